@@ -1,0 +1,201 @@
+"""The DVAC maths as pure, stateless functions.
+
+TIME CONVENTION (stated once, used everywhere unless a function says otherwise):
+    ``"noise_at_1"``: t = 1 is pure noise and t = 0 is data, as in pi0, openpi and LeRobot.
+    A flow-matching policy integrates dx/dt = v from t = 1 down to t = 0, the interpolant is
+    x_t = t * noise + (1 - t) * action, and the target velocity is u = noise - action.
+    ``"noise_at_0"`` is the flipped convention of GR00T (t = 0 noise, t = 1 data, u = action - noise);
+    every formula that depends on the direction says how it flips.
+
+Shapes follow one vocabulary: B environments (batch), H = chunk_size future actions, D action
+dimensions, K recorded denoising steps, L = tail (the last L of the K estimates).
+Every function accepts NumPy arrays, torch tensors or JAX arrays and returns the same kind, on the
+same device (Array API standard through ``array-api-compat``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ._array import array_namespace, device, to_numpy
+
+CONVENTIONS = ("noise_at_1", "noise_at_0")
+
+__all__ = [
+    "CONVENTIONS",
+    "check_convention",
+    "clean_estimate",
+    "tail_variance",
+    "execution_length",
+    "adaptive_threshold",
+    "check_finite",
+]
+
+
+def check_convention(convention: str) -> str:
+    """Return ``convention`` or raise a ValueError naming it."""
+    if convention not in CONVENTIONS:
+        raise ValueError(f"convention must be one of {CONVENTIONS}, got convention={convention!r}")
+    return convention
+
+
+def _time_like(t: Any, x: Any, xp: Any) -> Any:
+    """Broadcast a scalar or per-row time (B,) against x (B, H, D) as (B, 1, 1)."""
+    if isinstance(t, int | float):
+        return t
+    t = xp.asarray(t, dtype=x.dtype, device=device(x))
+    if t.ndim == 0:
+        return t
+    if t.ndim != x.ndim - 2 or tuple(t.shape) != tuple(x.shape[: x.ndim - 2]):
+        raise ValueError(
+            f"t must be a scalar or have shape {tuple(x.shape[: x.ndim - 2])} (the batch shape of x), "
+            f"got t.shape={tuple(t.shape)}"
+        )
+    return xp.reshape(t, tuple(t.shape) + (1, 1))
+
+
+def clean_estimate(x: Any, v: Any, t: Any, *, convention: str = "noise_at_1") -> Any:
+    """Clean-action estimate z (the one-step prediction of the data endpoint) from a flow state.
+
+    ``"noise_at_1"`` (pi0/openpi/LeRobot): z = x - t * v   (paper Eq. x0hat)
+    ``"noise_at_0"`` (GR00T, FLIPPED):      z = x + (1 - t) * v
+
+    Args:
+        x: sample at time t, shape (B, H, D) (any leading batch shape works).
+        v: velocity at (x, t), same shape as x.
+        t: scalar, or per-row times of shape (B,) broadcast over the chunk.
+        convention: time direction, see the module docstring.
+
+    Returns:
+        z: shape (B, H, D), same array kind and device as x.
+    """
+    check_convention(convention)
+    xp = array_namespace(x, v)
+    if tuple(x.shape) != tuple(v.shape):
+        raise ValueError(f"x and v must have the same shape, got x.shape={tuple(x.shape)}, v.shape={tuple(v.shape)}")
+    tb = _time_like(t, x, xp)
+    if convention == "noise_at_1":
+        return x - tb * v
+    return x + (1 - tb) * v
+
+
+def tail_variance(estimates: Any, tail: int, *, weights: Any = None) -> Any:
+    """Denoising variance V(k) of the last ``tail`` clean estimates (paper Eq. vk).
+
+    V(k) = sum_d w_d * (1/L) * sum_{i in last L} (z_{i,k,d} - mean_i z_{i,k,d})^2,
+    the population variance over denoising steps, summed over action dimensions.
+
+    Args:
+        estimates: clean estimates in denoising order, shape (..., K, H, D); typically (B, K, H, D).
+        tail: L, how many of the last estimates to use; 2 <= L <= K.
+        weights: optional non-negative per-dimension weights of shape (D,); 0 excludes a dimension
+            (padded action dims, a binary gripper). None means all ones.
+
+    Returns:
+        V: shape (..., H), same array kind and device as ``estimates``.
+    """
+    xp = array_namespace(estimates)
+    if estimates.ndim < 3:
+        raise ValueError(f"estimates must have shape (..., K, H, D), got estimates.shape={tuple(estimates.shape)}")
+    num_estimates = estimates.shape[-3]
+    if not isinstance(tail, int) or isinstance(tail, bool) or tail < 2 or tail > num_estimates:
+        raise ValueError(
+            f"tail must be an integer with 2 <= tail <= {num_estimates} (the number of estimates), got tail={tail!r}"
+        )
+    z = estimates[..., num_estimates - tail :, :, :]
+    mean = xp.mean(z, axis=-3, keepdims=True)
+    per_dim = xp.mean((z - mean) ** 2, axis=-3)  # (..., H, D)
+    if weights is not None:
+        w = xp.asarray(weights, dtype=estimates.dtype, device=device(estimates))
+        if w.ndim != 1 or w.shape[0] != estimates.shape[-1]:
+            raise ValueError(
+                f"weights must have shape ({estimates.shape[-1]},) (one per action dimension), got shape {tuple(w.shape)}"
+            )
+        w_host = to_numpy(w)
+        if (w_host < 0).any() or not (w_host == w_host).all():
+            raise ValueError(f"weights must be non-negative and finite, got weights={w_host.tolist()}")
+        per_dim = per_dim * w
+    return xp.sum(per_dim, axis=-1)
+
+
+def check_finite(variance: Any, name: str = "variance") -> None:
+    """Raise if any value is NaN or infinite: NaN > tau is False, so a NaN would silently run the whole chunk."""
+    xp = array_namespace(variance)
+    if not bool(xp.all(xp.isfinite(variance))):
+        host = to_numpy(variance)
+        bad = np.argwhere(~np.isfinite(host))
+        raise ValueError(
+            f"{name} must be finite, got {len(bad)} non-finite value(s), first at index "
+            f"{tuple(int(i) for i in bad[0])}: {host[tuple(bad[0])]!r}"
+        )
+
+
+def execution_length(variance: Any, tau: Any, *, n_min: int, n_max: int) -> Any:
+    """Executed prefix length N_exec from a variance sequence and a threshold (paper Eqs. Kh, Nexec).
+
+    K_h = {k : V(k) > tau};  N_exec = n_max if K_h is empty, else max(n_min, min K_h),
+    capped at n_max (the paper's rule leaves the cap implicit; it binds only when n_max < H).
+    Future indices are 0-based, so the first high-variance index k means actions 0..k-1 run.
+
+    Args:
+        variance: V, shape (..., H).
+        tau: threshold, a scalar or an array broadcastable to ``variance.shape[:-1]``.
+        n_min: minimum executed actions, 1 <= n_min <= n_max.
+        n_max: maximum executed actions, n_max <= H.
+
+    Returns:
+        N_exec: integer array of shape ``variance.shape[:-1]``, same array kind and device as ``variance``.
+    """
+    xp = array_namespace(variance)
+    horizon = variance.shape[-1]
+    _check_lengths(n_min, n_max, horizon)
+    check_finite(variance)
+    if isinstance(tau, int | float):
+        tau_b = tau
+    else:
+        tau_b = xp.asarray(tau, dtype=variance.dtype, device=device(variance))
+        tau_b = xp.broadcast_to(tau_b, tuple(variance.shape[:-1]))[..., None]
+    high = variance > tau_b  # (..., H) bool
+    high_int = xp.astype(high, xp.int32)
+    first = xp.argmax(high_int, axis=-1)  # index of the first True (0 when none)
+    any_high = xp.any(high, axis=-1)
+    first = xp.astype(first, xp.int64)
+    # Clipping to n_max as well: when n_max < H, a first high index beyond n_max still caps at n_max.
+    n = xp.where(any_high, xp.clip(first, min=n_min, max=n_max), xp.full_like(first, n_max))
+    return n
+
+
+def _check_lengths(n_min: int, n_max: int, horizon: int) -> None:
+    if not isinstance(n_min, int) or isinstance(n_min, bool) or n_min < 1:
+        raise ValueError(f"n_min must be an integer >= 1, got n_min={n_min!r}")
+    if not isinstance(n_max, int) or isinstance(n_max, bool) or n_max < n_min:
+        raise ValueError(f"n_max must be an integer >= n_min={n_min}, got n_max={n_max!r}")
+    if n_max > horizon:
+        raise ValueError(f"n_max must be <= the chunk size H={horizon}, got n_max={n_max}")
+
+
+def adaptive_threshold(window_values: Any, counts: Any, alpha: float) -> Any:
+    """Scale-adaptive threshold tau = mu + alpha * sigma of each row's rolling window (paper Eq. zscore).
+
+    Args:
+        window_values: shape (B, m, H): up to m previous variance sequences per row; slot j of row b is
+            valid when j < counts[b] (slots beyond are ignored, whatever they hold).
+        counts: shape (B,), the number of valid sequences per row, each >= 1.
+        alpha: tolerance in units of the window's population standard deviation, >= 0.
+
+    Returns:
+        tau: shape (B,), same array kind and device as ``window_values``.
+    """
+    xp = array_namespace(window_values)
+    b, m, h = window_values.shape
+    counts = xp.asarray(counts, device=device(window_values))
+    slots = xp.arange(m, device=device(window_values))
+    valid = xp.astype(slots[None, :] < counts[:, None], window_values.dtype)[:, :, None]  # (B, m, 1)
+    n_values = xp.astype(counts, window_values.dtype) * h
+    values = xp.where(valid > 0, window_values, xp.zeros_like(window_values))
+    mu = xp.sum(values, axis=(1, 2)) / n_values
+    dev = (values - mu[:, None, None]) * valid
+    sigma = xp.sqrt(xp.sum(dev**2, axis=(1, 2)) / n_values)
+    return mu + alpha * sigma

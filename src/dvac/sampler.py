@@ -1,0 +1,126 @@
+"""Euler sampling of a flow-matching policy that also returns its clean-action estimates.
+
+TIME CONVENTION: ``"noise_at_1"`` (default; pi0, openpi, LeRobot) integrates from t_0 = 1 (noise) to
+t_M = 0 (data) on the uniform grid t_i = 1 - i/M with dt = -1/M, so x_{i+1} = x_i + dt * v_i and the clean
+estimate is z_i = x_i - t_i * v_i (paper Eqs. euler_update, x0hat). ``"noise_at_0"`` (GR00T, FLIPPED)
+integrates t_i = i/M with dt = +1/M and z_i = x_i + (1 - t_i) * v_i.
+
+With uniform Euler steps the last estimate equals the returned chunk exactly: z_{M-1} = x_{M-1} - (1/M) v_{M-1}
+= x_M. Integrations use this as a check that the time convention was read correctly.
+
+Only the last ``tail`` estimates are ever held (a ring of L arrays, O(L*B*H*D) memory, not O(M*B*H*D)).
+No extra network evaluations: the estimates reuse the velocities the Euler loop computes anyway.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from ._array import array_namespace, device
+from .maths import check_convention, tail_variance
+
+__all__ = ["SampleResult", "StepInfo", "sample", "euler_times"]
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What an ``on_step`` hook sees at denoising step i (before the Euler update)."""
+
+    index: int
+    """i in 0..M-1."""
+    t: float
+    """Denoising time t_i."""
+    x: Any
+    """Sample x_i, (B, H, D)."""
+    velocity: Any
+    """v_i = velocity_fn(x_i, t_i), (B, H, D)."""
+    estimate: Any
+    """Clean estimate z_i, (B, H, D)."""
+
+
+@dataclass(frozen=True)
+class SampleResult:
+    """The record of one sampling run (arrays are of the input's kind and device)."""
+
+    actions: Any
+    """Final sample x_M, (B, H, D): the action chunk the policy returns."""
+    estimates: Any
+    """Clean estimates z_i of the last ``tail`` steps (all M if tail is None), (B, K, H, D), denoising order."""
+    times: Any
+    """t_i of the returned estimates, (K,)."""
+    variance: Any | None
+    """Tail variance V(k), (B, H), when ``tail`` was given; else None."""
+    nfe: int
+    """Network (velocity) evaluations spent: M."""
+
+
+def euler_times(num_steps: int, convention: str = "noise_at_1") -> list[float]:
+    """The M denoising times t_0..t_{M-1} at which the velocity is evaluated (uniform Euler grid)."""
+    check_convention(convention)
+    if convention == "noise_at_1":
+        return [1.0 - i / num_steps for i in range(num_steps)]
+    return [i / num_steps for i in range(num_steps)]
+
+
+def sample(
+    velocity_fn: Callable[[Any, Any], Any],
+    noise: Any,
+    num_steps: int,
+    *,
+    tail: int | None = None,
+    convention: str = "noise_at_1",
+    weights: Any = None,
+    on_step: Callable[[StepInfo], None] | None = None,
+) -> SampleResult:
+    """Integrate a velocity field from noise with M uniform Euler steps, keeping the clean estimates.
+
+    Args:
+        velocity_fn: ``velocity_fn(x, t) -> v`` with x (B, H, D) and t (B,) (the same time for every row),
+            returning v (B, H, D). Wrap conditioning (observations, language) in a closure.
+        noise: x_0, (B, H, D), any Array-API array (NumPy, torch, JAX).
+        num_steps: M >= 1.
+        tail: L, keep only the last L estimates and compute their variance; None keeps all M and
+            computes no variance. 2 <= L <= M.
+        convention: time direction (see the module docstring).
+        weights: optional (D,) per-dimension weights for the variance (see :func:`dvac.tail_variance`).
+        on_step: optional hook called once per step with a :class:`StepInfo` (e.g. logging, RTC-style
+            inspection). It observes; it does not change the integration.
+
+    Returns:
+        SampleResult with actions (B, H, D), estimates (B, K, H, D), times (K,), variance (B, H) | None, nfe = M.
+    """
+    check_convention(convention)
+    if not isinstance(num_steps, int) or isinstance(num_steps, bool) or num_steps < 1:
+        raise ValueError(f"num_steps must be an integer >= 1, got num_steps={num_steps!r}")
+    if tail is not None and (not isinstance(tail, int) or isinstance(tail, bool) or tail < 2 or tail > num_steps):
+        raise ValueError(f"tail must be None or an integer with 2 <= tail <= num_steps={num_steps}, got tail={tail!r}")
+    xp = array_namespace(noise)
+    if noise.ndim != 3:
+        raise ValueError(f"noise must have shape (B, H, D), got noise.shape={tuple(noise.shape)}")
+    batch = noise.shape[0]
+    dt = (-1.0 if convention == "noise_at_1" else 1.0) / num_steps
+    times = euler_times(num_steps, convention)
+    keep = num_steps if tail is None else tail
+    first_kept = num_steps - keep
+    kept: deque[Any] = deque(maxlen=keep)
+    x = noise
+    for i, t in enumerate(times):
+        t_batch = xp.full((batch,), t, dtype=noise.dtype, device=device(noise))
+        v = velocity_fn(x, t_batch)
+        if tuple(v.shape) != tuple(x.shape):
+            raise ValueError(f"velocity_fn must return shape {tuple(x.shape)}, got {tuple(v.shape)}")
+        if i >= first_kept or on_step is not None:
+            # clean_estimate(x, v, t) inlined: the hot loop skips re-validating what was checked above.
+            z = x - t * v if convention == "noise_at_1" else x + (1.0 - t) * v
+            if i >= first_kept:  # estimates before the tail are never needed: don't even compute them
+                kept.append(z)
+            if on_step is not None:
+                on_step(StepInfo(index=i, t=t, x=x, velocity=v, estimate=z))
+        x = x + dt * v
+    estimates = xp.stack(list(kept), axis=1)
+    kept_times = xp.asarray(times[first_kept:], dtype=noise.dtype, device=device(noise))
+    variance = tail_variance(estimates, tail, weights=weights) if tail is not None else None
+    return SampleResult(actions=x, estimates=estimates, times=kept_times, variance=variance, nfe=num_steps)
