@@ -131,7 +131,7 @@ def test_bad_inputs():
         dvac.FixedHorizon(ScriptedPolicy(), 0)
     with pytest.raises(ValueError, match="n must be <= the chunk size H=8, got n=9"):
         dvac.FixedHorizon(ScriptedPolicy(), 9).act(np.zeros((1, 1)))
-    with pytest.raises(ValueError, match="obs has a batch of 2 but the executor runs num_envs=3"):
+    with pytest.raises(ValueError, match="obs has a batch of 2 but the executor expects num_envs=3"):
         dvac.FixedHorizon(ScriptedPolicy(), 2, num_envs=3).act(np.zeros((2, 1)))
     with pytest.raises(ValueError, match="policy must have a predict_chunk"):
         dvac.FixedHorizon(object(), 2)
@@ -146,3 +146,19 @@ def test_bad_inputs():
 
     with pytest.raises(ValueError, match="DVACExecutor needs the policy's denoising variance"):
         dvac.DVACExecutor(NoVariance()).act(np.zeros((1, 1)))
+
+
+def test_paused_environments_keep_their_queues():
+    policy = ScriptedPolicy()
+    ex = dvac.FixedHorizon(policy, 4, num_envs=3)
+    ex.act(np.array([[0.0], [1.0], [2.0]]))
+    # Only environment 2 steps for a while; environments 0 and 1 are paused mid-chunk.
+    for s in range(5):
+        a = ex.act(np.array([[2.0 + 10 * (s + 1)]]), env_ids=[2])
+    assert a.shape == (1, 2) and ex.steps.tolist() == [1, 1, 6]
+    assert [len(c) for c in policy.calls] == [3, 1]  # env 2 replanned alone at its step 4
+    np.testing.assert_array_equal(ex.act(np.zeros((2, 1)), env_ids=[0, 1])[:, 1], [1.0, 1.0])
+    with pytest.raises(ValueError, match="obs has a batch of 2 but the executor expects 1 env_ids"):
+        ex.act(np.zeros((2, 1)), env_ids=[0])
+    with pytest.raises(ValueError, match="env_ids must not repeat"):
+        ex.act(np.zeros((2, 1)), env_ids=[0, 0])

@@ -155,19 +155,27 @@ class ChunkExecutor:
         self.exec_lengths: list[list[int]] = [[] for _ in range(num_envs)]  # N_exec per call, per episode
 
     # ----------------------------------------------------------------------------------------- interface
-    def act(self, obs: Any) -> np.ndarray:
-        """One action per environment: (B, A) NumPy. Calls the policy for the environments that need a chunk."""
+    def act(self, obs: Any, env_ids: Any = None) -> np.ndarray:
+        """One action per environment: (b, A) NumPy. Calls the policy for the environments that need a chunk.
+
+        Args:
+            obs: observations of all B environments, or of the rows ``env_ids`` only (batch first).
+            env_ids: the environments stepping now (default: all). Others are paused: their queues and
+                counters stay as they are (an evaluation whose episodes end at different times).
+        """
+        rows = np.arange(self.num_envs) if env_ids is None else self._rows(env_ids)
         b = batch_size(obs)
-        if b != self.num_envs:
-            raise ValueError(f"obs has a batch of {b} but the executor runs num_envs={self.num_envs}")
-        need = np.flatnonzero(self._remaining == 0)
-        if need.size:
-            self._replan(obs if need.size == self.num_envs else take_rows(obs, need), need)
-        rows = np.arange(self.num_envs)
-        actions = self._chunks[rows, self._pos].copy()
-        self._pos += 1
-        self._remaining -= 1
-        self.steps += 1
+        if b != len(rows):
+            expected = f"num_envs={self.num_envs}" if env_ids is None else f"{len(rows)} env_ids"
+            raise ValueError(f"obs has a batch of {b} but the executor expects {expected}")
+        empty = self._remaining[rows] == 0
+        if empty.any():
+            local = np.flatnonzero(empty)
+            self._replan(obs if local.size == len(rows) else take_rows(obs, local), rows[local])
+        actions = self._chunks[rows, self._pos[rows]].copy()
+        self._pos[rows] += 1
+        self._remaining[rows] -= 1
+        self.steps[rows] += 1
         return actions
 
     def reset(self, env_ids: Any = None) -> None:
@@ -182,6 +190,11 @@ class ChunkExecutor:
             self.exec_lengths[r] = []
         self.episode[rows] += 1
         self._reset_strategy(rows)
+
+    @property
+    def needs_chunk(self) -> np.ndarray:
+        """(B,) bool: environments whose next ``act`` calls the policy (their queue is empty)."""
+        return self._remaining == 0
 
     def pop_records(self, env_id: int) -> list[DecisionRecord]:
         """Remove and return the recorded decisions of one environment (e.g. at the end of its episode)."""
@@ -256,6 +269,8 @@ class ChunkExecutor:
         rows = np.asarray(list(env_ids) if not isinstance(env_ids, np.ndarray) else env_ids, dtype=np.int64)
         if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= self.num_envs)):
             raise ValueError(f"env_ids must be integers in [0, {self.num_envs}), got env_ids={env_ids!r}")
+        if len(np.unique(rows)) != len(rows):
+            raise ValueError(f"env_ids must not repeat, got env_ids={rows.tolist()}")
         return rows
 
 

@@ -1,0 +1,131 @@
+"""Training throughput and inference latency of the benchmark's flow policy, measured in one run.
+
+A synthetic MetaWorld-sized dataset (default 60 episodes x 150 frames, O = 39, A = 4, actions in
+[-1, 1]) is trained on for ``--steps`` steps with the default PolicyConfig / TrainConfig (batch
+size and thread count from the flags); then the trained EMA model predicts chunks (H = 16, M = 10
+Euler steps, tail L = 5) for B = 1 and B = 8 observations. Prints samples/s, seconds per 1000
+steps (and the projection to the default 5000 steps), and the median / 90th-percentile latency per
+chunk. Machines are noisy (shared CPUs especially): compare numbers from one run only.
+
+Run: ``python benchmarks/train_throughput.py [--steps 300] [--threads 2]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from dvac.bench.policy import FlowChunkPolicy, PolicyConfig, load_checkpoint
+from dvac.bench.train import TrainConfig, train
+
+OBS_DIM, ACTION_DIM = 39, 4
+
+
+@dataclass(frozen=True)
+class SyntheticDataset:
+    """The fields of ``dvac.bench.data.Dataset`` (training only reads these)."""
+
+    observations: np.ndarray
+    actions: np.ndarray
+    episode_index: np.ndarray
+    frame_index: np.ndarray
+    task_index: np.ndarray
+    tasks: tuple[str, ...] = ("synthetic-reach",)
+    metadata: dict = field(default_factory=dict)
+
+
+def synthetic_dataset(num_episodes: int, length: int, seed: int = 0) -> SyntheticDataset:
+    """Reach-like episodes laid out like MetaWorld's 39-D state.
+
+    A point "hand" moves toward a per-episode goal with a saturating proportional controller
+    (the action, clipped to [-1, 1] like the scripted policies'); the gripper closes half way.
+    obs = [hand (3), gripper (1), object (3), object quaternion (4), zero padding (7),
+    the previous frame's 18 values, goal (3)].
+    """
+    rng = np.random.default_rng(seed)
+    observations = np.zeros((num_episodes, length, OBS_DIM), np.float32)
+    actions = np.zeros((num_episodes, length, ACTION_DIM), np.float32)
+    for episode in range(num_episodes):
+        hand = rng.uniform(-0.1, 0.1, 3)
+        goal = rng.uniform(-0.3, 0.3, 3)
+        obj = goal + rng.normal(0.0, 0.02, 3)
+        previous = np.zeros(18)
+        for frame in range(length):
+            gripper = 1.0 if frame > length // 2 else -1.0
+            action = np.r_[np.clip(10.0 * (goal - hand), -1.0, 1.0), gripper]
+            current = np.r_[hand, gripper, obj, [1.0, 0.0, 0.0, 0.0], np.zeros(7)]
+            observations[episode, frame] = np.r_[current, previous if frame else current, goal]
+            actions[episode, frame] = action
+            previous = current
+            hand = hand + 0.01 * action[:3] + rng.normal(0.0, 1e-3, 3)
+    n = num_episodes * length
+    return SyntheticDataset(
+        observations=observations.reshape(n, OBS_DIM),
+        actions=actions.reshape(n, ACTION_DIM),
+        episode_index=np.repeat(np.arange(num_episodes), length).astype(np.int64),
+        frame_index=np.tile(np.arange(length), num_episodes).astype(np.int64),
+        task_index=np.zeros(n, np.int64),
+    )
+
+
+def chunk_latency_ms(policy: FlowChunkPolicy, obs: np.ndarray, repeats: int) -> tuple[float, float]:
+    """(median, 90th percentile) milliseconds per predict_chunk call on ``obs`` (B, O)."""
+    for _ in range(5):  # warm-up: allocator, thread pool
+        policy.predict_chunk(obs)
+    seconds = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        policy.predict_chunk(obs)
+        seconds.append(time.perf_counter() - start)
+    return 1e3 * float(np.median(seconds)), 1e3 * float(np.percentile(seconds, 90))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=300, help="training steps to time")
+    parser.add_argument("--batch-size", type=int, default=TrainConfig().batch_size)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (train and inference)")
+    parser.add_argument("--episodes", type=int, default=60)
+    parser.add_argument("--length", type=int, default=150, help="frames per episode")
+    parser.add_argument("--repeats", type=int, default=100, help="timed inference calls per batch")
+    args = parser.parse_args()
+
+    dataset = synthetic_dataset(args.episodes, args.length)
+    policy_config = PolicyConfig(obs_dim=OBS_DIM, action_dim=ACTION_DIM)
+    train_config = TrainConfig(
+        steps=args.steps,
+        batch_size=args.batch_size,
+        warmup_steps=min(TrainConfig().warmup_steps, args.steps),
+        num_threads=args.threads,
+        log_every=max(1, args.steps // 10),
+    )
+    print(f"dataset: {args.episodes} episodes x {args.length} frames = "
+          f"{len(dataset.observations)} frames, O={OBS_DIM}, A={ACTION_DIM}")
+    print(f"policy: {policy_config}")
+    with tempfile.TemporaryDirectory() as out_dir:
+        result = train(dataset, policy_config, train_config, out_dir, progress=False)
+        model = load_checkpoint(out_dir)
+    seconds_per_1000 = 1000.0 * result.wall_time_s / result.steps
+    print(f"parameters: {result.num_parameters / 1e6:.2f}M")
+    print(f"training: {result.steps} steps x batch {args.batch_size} on {args.threads} threads in "
+          f"{result.wall_time_s:.1f} s -> {result.samples_per_s:.0f} samples/s, "
+          f"{seconds_per_1000:.1f} s per 1000 steps "
+          f"(default {TrainConfig().steps} steps: ~{seconds_per_1000 * TrainConfig().steps / 1000 / 60:.1f} min)")
+    print(f"loss: {result.initial_loss:.4f} (first {train_config.log_every} steps) -> "
+          f"{result.final_loss:.4f} (last {train_config.log_every})")
+
+    torch.set_num_threads(args.threads)
+    policy = FlowChunkPolicy(model, num_steps=10, tail=5, seed=0)
+    for batch in (1, 8):
+        median, p90 = chunk_latency_ms(policy, dataset.observations[:batch], args.repeats)
+        print(f"inference B={batch}: {median:.1f} ms per chunk (median; p90 {p90:.1f} ms), "
+              f"H={policy.chunk_size}, M={policy.num_steps}")
+
+
+if __name__ == "__main__":
+    main()

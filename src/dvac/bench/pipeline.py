@@ -1,0 +1,381 @@
+"""The embedded benchmark end to end: demonstrations -> a trained flow policy -> evaluation -> report.
+
+``run_bench(preset, run_dir)`` runs every stage, reusing finished ones (a dataset, a checkpoint, recorded
+episodes) unless told to redo them, so an interrupted ``dvac bench`` resumes where it stopped.
+
+Run directory::
+
+    RUN_DIR/
+      run.json                        preset, config, versions, expected units (written first)
+      data/<task>/                    demonstrations (Parquet + meta.json)
+      checkpoints/<name>/             safetensors + config.json per trained policy
+      episodes/<task>__<condition>__<method>.jsonl    one line per finished episode
+      summary.json, report.md, report.html, figures/
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import os
+import platform
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .evaluate import EvalConfig, WorkUnit, default_methods, episodes_path, parse_method, run_unit
+from .records import atomic_write_json, read_jsonl
+from .runner import Runner, make_runner
+
+__all__ = ["BenchPreset", "PRESETS", "get_preset", "run_bench", "package_versions", "RUN_FORMAT_VERSION"]
+
+RUN_FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class BenchPreset:
+    """A whole benchmark configuration. Every field is recorded in ``run.json``."""
+
+    name: str
+    """Preset name (smoke, quick, full)."""
+    cases: tuple[tuple[str, str], ...]
+    """(task, condition) pairs to evaluate; each task gets one policy trained on its demonstrations."""
+    demos_per_task: int
+    """Successful scripted demonstrations collected per task (failed ones are dropped and counted)."""
+    demo_action_noise: float = 0.1
+    """DART-style noise std on executed demonstration actions (labels stay clean)."""
+    multitask: bool = False
+    """Train one policy over all tasks (conditioned on the task) instead of one per task."""
+    policy: dict[str, Any] = field(default_factory=dict)
+    """:class:`dvac.bench.policy.PolicyConfig` overrides (chunk_size, width, depth, ...)."""
+    train: dict[str, Any] = field(default_factory=dict)
+    """:class:`dvac.bench.train.TrainConfig` overrides (steps, batch_size, ...)."""
+    train_preset: str = "default"
+    """Named TrainConfig preset the overrides apply to."""
+    train_seeds: tuple[int, ...] = (0,)
+    """Training seeds; each gives its own policy and evaluation (the full preset uses 3)."""
+    episodes: int = 50
+    """Evaluation episodes per method per case (identical layout seeds for every method)."""
+    methods: tuple[str, ...] = tuple(default_methods())
+    """Execution strategies (see :func:`dvac.bench.evaluate.parse_method`)."""
+    max_episode_steps: int = 300
+    """Evaluation step limit (< MetaWorld's 500)."""
+    num_envs: int = 8
+    """Environments stepped together per work unit."""
+    num_steps: int = 10
+    """M, Euler steps per policy call."""
+    workers: int = 2
+    """Parallel evaluation worker processes (the machine has 2 cores)."""
+
+    def __post_init__(self) -> None:
+        if not self.cases:
+            raise ValueError("cases must name at least one (task, condition) pair")
+        for name in ("demos_per_task", "episodes", "max_episode_steps", "num_envs", "num_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {name}={value!r}")
+        for method in self.methods:
+            parse_method(method)
+        if not self.train_seeds:
+            raise ValueError("train_seeds must name at least one seed")
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        seen: dict[str, None] = {}
+        for task, _ in self.cases:
+            seen.setdefault(task, None)
+        return tuple(seen)
+
+    def with_overrides(self, **changes: Any) -> BenchPreset:
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["cases"] = [list(c) for c in self.cases]
+        return d
+
+
+PRESETS: dict[str, BenchPreset] = {
+    # The test suite's end-to-end run: every stage on tiny budgets (minutes on 2 cores).
+    "smoke": BenchPreset(
+        name="smoke",
+        cases=(("button-press-topdown-v3", "clean"),),
+        demos_per_task=4,
+        policy={"width": 64, "depth": 1, "num_heads": 2},
+        train={"steps": 60, "batch_size": 32, "warmup_steps": 10, "log_every": 10},
+        train_preset="default",
+        episodes=3,
+        methods=("fixed-4", "fixed-16", "dvac-tau0.01", "dvac-alpha2"),
+        max_episode_steps=60,
+        num_envs=3,
+        num_steps=6,
+        workers=1,
+    ),
+    # `make bench`: three contact-rich cases where fixed horizons differ in success (see README).
+    "quick": BenchPreset(
+        name="quick",
+        cases=(("peg-insert-side-v3", "clean"), ("pick-place-v3", "perturbed"), ("push-v3", "perturbed")),
+        demos_per_task=40,
+        train={"steps": 3000},
+        episodes=50,
+        methods=("fixed-1", "fixed-2", "fixed-4", "fixed-8", "fixed-16", "dvac-alpha1", "dvac-alpha2", "dvac-alpha3"),
+        max_episode_steps=300,
+    ),
+    # Hours: MT10 plus harder tasks, clean and perturbed, a multi-task policy, 3 training seeds.
+    "full": BenchPreset(
+        name="full",
+        cases=tuple(
+            (task, condition)
+            for task in (
+                "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
+                "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
+                "assembly-v3", "hammer-v3", "disassemble-v3", "pick-out-of-hole-v3",
+            )
+            for condition in ("clean", "perturbed")
+        ),
+        demos_per_task=60,
+        multitask=True,
+        train={"steps": 30000},
+        train_seeds=(0, 1, 2),
+        episodes=100,
+        methods=tuple(default_methods(taus=(0.001, 0.01, 0.1))),
+    ),
+}
+
+
+def get_preset(name: str) -> BenchPreset:
+    if name not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got preset={name!r}")
+    return PRESETS[name]
+
+
+def package_versions() -> dict[str, str]:
+    names = ["dvac", "numpy", "torch", "metaworld", "mujoco", "gymnasium", "pyarrow", "safetensors", "scipy", "matplotlib"]
+    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+    for n in names:
+        try:
+            out[n] = importlib.metadata.version(n)
+        except importlib.metadata.PackageNotFoundError:
+            out[n] = "not installed"
+    return out
+
+
+def _check_writable(run_dir: Path) -> None:
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        probe = run_dir / ".write-probe"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"run directory {str(run_dir)!r} is not writable: {err.strerror or err}") from err
+
+
+def _checkpoint_name(preset: BenchPreset, task: str | None, seed: int) -> str:
+    return f"{'multitask' if task is None else task}-s{seed}"
+
+
+def _log(message: str) -> None:
+    print(f"[dvac] {message}", file=sys.stderr, flush=True)
+
+
+def prepare_data(preset: BenchPreset, run_dir: Path, *, redo: bool = False, progress: bool = True) -> dict[str, Path]:
+    """Collect (or reuse) each task's demonstrations; returns task -> dataset directory."""
+    from .data import collect
+
+    out = {}
+    for i, task in enumerate(preset.tasks):
+        path = run_dir / "data" / task
+        _log(f"demonstrations for {task}: {path}")
+        collect(task, preset.demos_per_task, seed=1000 * i, action_noise_std=preset.demo_action_noise,
+                out_dir=path, overwrite=redo, progress=progress)
+        out[task] = path
+    return out
+
+
+def train_policies(preset: BenchPreset, run_dir: Path, datasets: dict[str, Path], *, redo: bool = False,
+                   progress: bool = True) -> dict[tuple[str, int], Path]:
+    """Train (or reuse) the policies; returns (task, train seed) -> checkpoint directory."""
+    from .data import concatenate_datasets, load_dataset
+    from .policy import PolicyConfig
+    from .train import TrainConfig, train
+
+    checkpoints: dict[tuple[str, int], Path] = {}
+    groups: list[tuple[str | None, list[str]]] = (
+        [(None, list(preset.tasks))] if preset.multitask else [(t, [t]) for t in preset.tasks]
+    )
+    for group_task, tasks in groups:
+        loaded = [load_dataset(datasets[t]) for t in tasks]
+        dataset = loaded[0] if len(loaded) == 1 else concatenate_datasets(loaded)
+        for seed in preset.train_seeds:
+            name = _checkpoint_name(preset, group_task, seed)
+            path = run_dir / "checkpoints" / name
+            policy_config = PolicyConfig(obs_dim=dataset.observations.shape[1], action_dim=dataset.actions.shape[1],
+                                         num_tasks=len(dataset.tasks), num_steps=preset.num_steps,
+                                         **preset.policy)
+            train_config = TrainConfig.preset(preset.train_preset, **{**preset.train, "seed": seed})
+            _log(f"training {name} on {len(dataset.observations)} frames of {', '.join(tasks)}: {path}")
+            result = train(dataset, policy_config, train_config, path, progress=progress, overwrite=redo)
+            _log(f"  {'reused' if result.reused else 'trained'}: final loss {result.final_loss:.4f}, "
+                 f"{result.samples_per_s:.0f} samples/s, {result.num_parameters / 1e6:.2f}M parameters")
+            for t in tasks:
+                checkpoints[(t, seed)] = path
+    return checkpoints
+
+
+def evaluation_units(preset: BenchPreset, run_dir: Path, checkpoints: dict[tuple[str, int], Path]) -> list[WorkUnit]:
+    from .envs import evaluation_seeds
+
+    seeds = tuple(evaluation_seeds(preset.episodes))
+    eval_cfg = dataclasses.asdict(EvalConfig(num_envs=preset.num_envs, num_steps=preset.num_steps))
+    units = []
+    for task, condition in preset.cases:
+        for train_seed in preset.train_seeds:
+            for method in preset.methods:
+                units.append(WorkUnit(
+                    run_dir=str(run_dir), checkpoint=str(checkpoints[(task, train_seed)]), task=task,
+                    condition=condition, method=parse_method(method).name, seeds=seeds,
+                    env={"max_episode_steps": preset.max_episode_steps}, eval=eval_cfg, train_seed=train_seed,
+                ))
+    return units
+
+
+class _EpisodeProgress:
+    """A progress bar fed by polling the episode files (workers are separate processes)."""
+
+    def __init__(self, units: list[WorkUnit], enabled: bool) -> None:
+        self.units = units
+        self.total = sum(len(u.seeds) for u in units)
+        self.enabled = enabled
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def counts(self) -> tuple[int, int]:
+        done = succ = 0
+        for path in {episodes_path(u.run_dir, u.task, u.condition, u.method, u.train_seed) for u in self.units}:
+            recs = read_jsonl(path)
+            done += len(recs)
+            succ += sum(bool(r.get("success")) for r in recs)
+        return done, succ
+
+    def __enter__(self) -> _EpisodeProgress:
+        if self.enabled:
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(total=self.total, desc="episodes", unit="ep", dynamic_ncols=True)
+            self._thread = threading.Thread(target=self._poll, daemon=True)
+            self._thread.start()
+        return self
+
+    def _poll(self) -> None:
+        while not self._stop.wait(2.0):
+            self._refresh()
+
+    def _refresh(self) -> None:
+        done, succ = self.counts()
+        self._bar.n = done
+        self._bar.set_postfix_str(f"success so far {succ}/{done}" if done else "")
+        self._bar.refresh()
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.enabled:
+            self._stop.set()
+            if self._thread is not None:
+                self._thread.join()
+            self._refresh()
+            self._bar.close()
+
+
+def evaluate_units(units: list[WorkUnit], runner: Runner, *, progress: bool = True) -> None:
+    with _EpisodeProgress(units, progress):
+        for _unit, _result in runner.run(run_unit, units):
+            pass
+
+
+def run_bench(
+    preset: BenchPreset | str,
+    run_dir: str | os.PathLike,
+    *,
+    workers: int | None = None,
+    redo: bool = False,
+    progress: bool = True,
+    report: bool = True,
+    runner_factory: Callable[[int], Runner] = make_runner,
+) -> dict[str, Any]:
+    """Run the whole benchmark for ``preset`` into ``run_dir``; returns the summary (also summary.json)."""
+    if isinstance(preset, str):
+        preset = get_preset(preset)
+    run_dir = Path(run_dir)
+    _check_writable(run_dir)
+    started = time.time()
+    datasets = prepare_data(preset, run_dir, redo=redo, progress=progress)
+    checkpoints = train_policies(preset, run_dir, datasets, redo=redo, progress=progress)
+    units = evaluation_units(preset, run_dir, checkpoints)
+    write_run_manifest(run_dir, preset, units)
+    n_workers = preset.workers if workers is None else workers
+    _log(f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with {n_workers} worker(s): "
+         f"{run_dir / 'episodes'}")
+    evaluate_units(units, runner_factory(n_workers), progress=progress)
+    write_run_manifest(run_dir, preset, units, wall_time_s=time.time() - started)
+    from .analysis import load_run, summarize, write_summary
+
+    run = load_run(run_dir)
+    summary = summarize(run)
+    write_summary(run)
+    if report:
+        from .report import build_report
+
+        paths = build_report(run_dir)
+        _log(f"report: {paths.html}")
+    _log(f"summary: {run_dir / 'summary.json'}")
+    return summary
+
+
+def write_run_manifest(run_dir: Path, preset: BenchPreset, units: list[WorkUnit], *,
+                       wall_time_s: float | None = None) -> None:
+    """run.json: what the run is, what it expects, and measured timing (policy latency from the episodes)."""
+    latency, calls = 0.0, 0
+    for u in units:
+        for rec in read_jsonl(episodes_path(u.run_dir, u.task, u.condition, u.method, u.train_seed)):
+            latency += float(rec.get("inference_time_s", 0.0))
+            calls += int(rec.get("policy_calls", 0))
+    manifest = {
+        "format_version": RUN_FORMAT_VERSION,
+        "preset": preset.name,
+        "config": preset.to_dict(),
+        "versions": package_versions(),
+        "expected_units": [
+            {"task": u.task, "condition": u.condition, "method": u.method, "seeds": list(u.seeds),
+             "train_seed": u.train_seed}
+            for u in units
+        ],
+        # MetaWorld's control period: frame_skip 5 x MuJoCo timestep 0.0025 s = 12.5 ms.
+        "control_period_s": 0.0125,
+        "policy_latency_s": latency / calls if calls else None,
+        "wall_time_s": wall_time_s,
+        "status": "complete" if wall_time_s is not None else "running",
+    }
+    atomic_write_json(run_dir / "run.json", manifest)
+
+
+def write_eval_manifest(cmd: Any) -> tuple[list[WorkUnit], BenchPreset]:
+    """Units and run.json for a stand-alone ``dvac eval`` (one checkpoint, one task and condition)."""
+    from .envs import resolve_task
+
+    checkpoint = Path(cmd.checkpoint)
+    if not (checkpoint / "config.json").exists():
+        raise FileNotFoundError(f"checkpoint {str(checkpoint)!r} not found (expected {checkpoint / 'config.json'})")
+    task = resolve_task(cmd.task)
+    preset = BenchPreset(
+        name="eval", cases=((task, cmd.condition),), demos_per_task=1, episodes=cmd.episodes,
+        methods=tuple(parse_method(m).name for m in cmd.methods), max_episode_steps=cmd.max_episode_steps,
+        num_envs=cmd.num_envs, num_steps=cmd.num_steps, workers=cmd.workers,
+    )
+    run_dir = Path(cmd.run_dir)
+    _check_writable(run_dir)
+    units = evaluation_units(preset, run_dir, {(task, 0): checkpoint})
+    write_run_manifest(run_dir, preset, units)
+    return units, preset

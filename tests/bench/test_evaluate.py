@@ -1,0 +1,122 @@
+"""Evaluation units: method names, resume after an interruption, determinism, bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dvac.bench.evaluate import MethodSpec, WorkUnit, default_methods, episodes_path, parse_method, run_unit
+from dvac.bench.records import append_jsonl, read_jsonl, repair_jsonl
+
+
+@pytest.mark.parametrize(
+    ("name", "spec"),
+    [
+        ("fixed-8", MethodSpec(kind="fixed", n=8)),
+        ("dvac-alpha2", MethodSpec(kind="dvac", alpha=2.0)),
+        ("dvac-alpha1.5", MethodSpec(kind="dvac", alpha=1.5)),
+        ("dvac-tau0.01", MethodSpec(kind="dvac", tau=0.01)),
+        ("dvac-alpha2-L3-m10-nmax8", MethodSpec(kind="dvac", alpha=2.0, tail=3, window=10, n_max=8)),
+    ],
+)
+def test_method_names_round_trip(name, spec):
+    assert parse_method(name) == spec
+    assert spec.name == name
+    assert parse_method("dvac-tau1e-3").name == "dvac-tau0.001"
+
+
+def test_default_methods():
+    assert default_methods(taus=(0.01,)) == [
+        "fixed-1", "fixed-2", "fixed-4", "fixed-8", "fixed-16", "dvac-tau0.01", "dvac-alpha1", "dvac-alpha2", "dvac-alpha3",
+    ]
+
+
+@pytest.mark.parametrize(
+    ("name", "match"),
+    [("fixed-0", "n >= 1"), ("dvac-beta2", "unknown method 'dvac-beta2'"), ("dvac-tau0", "tau must be a finite number > 0"),
+     ("greedy", "unknown method 'greedy'")],
+)
+def test_bad_methods(name, match):
+    with pytest.raises(ValueError, match=match):
+        parse_method(name)
+
+
+def test_method_larger_than_chunk():
+    with pytest.raises(ValueError, match=r"fixed-32.*n=32 > the policy's chunk size H=16"):
+        parse_method("fixed-32").check_chunk_size(16)
+    with pytest.raises(ValueError, match=r"N_max=20 > the policy's chunk size H=16"):
+        parse_method("dvac-alpha2-nmax20").check_chunk_size(16)
+
+
+def test_jsonl_torn_line_is_repaired(tmp_path):
+    path = tmp_path / "e.jsonl"
+    append_jsonl(path, [{"seed": 1}, {"seed": 2}])
+    with open(path, "a") as f:
+        f.write('{"seed": 3, "succ')  # a write cut off by kill -9
+    assert [r["seed"] for r in read_jsonl(path)] == [1, 2]
+    append_jsonl(path, [{"seed": 3}])
+    assert [r["seed"] for r in read_jsonl(path)] == [1, 2, 3]
+    assert repair_jsonl(path) == 0
+    path.write_text('{"seed": 1}\nnot json\n')
+    with pytest.raises(ValueError, match="line 2 is not valid JSON"):
+        read_jsonl(path)
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    """A tiny untrained policy checkpoint of the MetaWorld shapes (evaluation plumbing needs no skill)."""
+    torch = pytest.importorskip("torch")
+    from dvac.bench.policy import FlowPolicy, PolicyConfig, save_checkpoint
+
+    torch.manual_seed(0)
+    config = PolicyConfig(obs_dim=39, action_dim=4, chunk_size=8, width=32, depth=1, num_heads=2, num_steps=4)
+    path = tmp_path_factory.mktemp("ckpt") / "policy"
+    save_checkpoint(FlowPolicy(config), config, path)
+    return path
+
+
+def _unit(run_dir, checkpoint, method, seeds, num_envs=2):
+    return WorkUnit(run_dir=str(run_dir), checkpoint=str(checkpoint), task="reach-v3", condition="clean",
+                    method=method, seeds=tuple(seeds), env={"max_episode_steps": 20},
+                    eval={"num_envs": num_envs, "num_steps": 4, "tail": 3})
+
+
+def _strip_timing(records):
+    return [{k: v for k, v in r.items() if not k.endswith("time_s")} for r in records]
+
+
+def test_unit_records_and_resumes(tmp_path, tiny_checkpoint):
+    seeds = [1_000_000 + i for i in range(5)]
+    full = run_unit(_unit(tmp_path / "a", tiny_checkpoint, "dvac-alpha2-L3", seeds))
+    assert full.episodes_done == 5
+    recs = read_jsonl(episodes_path(tmp_path / "a", "reach-v3", "clean", "dvac-alpha2-L3"))
+    assert sorted(r["seed"] for r in recs) == seeds
+    r = recs[0]
+    assert r["steps"] == len(r["operating"]) == 20 and sum(r["exec_lengths"]) >= r["steps"]
+    assert r["policy_calls"] == len(r["trace"]) == len(r["exec_lengths"]) and r["nfe"] == 4 * r["policy_calls"]
+    assert all(len(t["variance"]) == 8 and t["tau"] > 0 for t in r["trace"])
+
+    # Interrupted run: only 2 episodes made it to disk (plus a torn line), then the unit runs again.
+    path_b = episodes_path(tmp_path / "b", "reach-v3", "clean", "dvac-alpha2-L3")
+    run_unit(_unit(tmp_path / "b", tiny_checkpoint, "dvac-alpha2-L3", seeds[:2]))
+    with open(path_b, "a") as f:
+        f.write('{"seed": 1000002, "tr')
+    resumed = run_unit(_unit(tmp_path / "b", tiny_checkpoint, "dvac-alpha2-L3", seeds))
+    assert resumed.episodes_done == 3
+    by_seed = lambda rs: sorted(_strip_timing(rs), key=lambda x: x["seed"])  # noqa: E731
+    assert by_seed(read_jsonl(path_b)) == by_seed(recs)  # same episodes, none lost or counted twice
+    assert run_unit(_unit(tmp_path / "b", tiny_checkpoint, "dvac-alpha2-L3", seeds)).episodes_done == 0
+
+
+def test_outcomes_do_not_depend_on_batching(tmp_path, tiny_checkpoint):
+    seeds = [1_000_000 + i for i in range(3)]
+    run_unit(_unit(tmp_path / "b1", tiny_checkpoint, "fixed-4", seeds, num_envs=1))
+    run_unit(_unit(tmp_path / "b3", tiny_checkpoint, "fixed-4", seeds, num_envs=3))
+    a = read_jsonl(episodes_path(tmp_path / "b1", "reach-v3", "clean", "fixed-4"))
+    b = read_jsonl(episodes_path(tmp_path / "b3", "reach-v3", "clean", "fixed-4"))
+    key = lambda rs: sorted(_strip_timing(rs), key=lambda x: x["seed"])  # noqa: E731
+    assert key(a) == key(b)
+    assert all(r["exec_lengths"] == [4] * 5 for r in a)
+    np.testing.assert_allclose(json.loads(json.dumps(a[0]["trace"][0]["variance"])), a[0]["trace"][0]["variance"])
