@@ -7,7 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from dvac.bench.evaluate import MethodSpec, WorkUnit, default_methods, episodes_path, parse_method, run_unit
+from dvac.bench.evaluate import (
+    MethodSpec,
+    WorkUnit,
+    default_methods,
+    episodes_path,
+    parse_method,
+    run_unit,
+)
 from dvac.bench.records import append_jsonl, read_jsonl, repair_jsonl
 
 

@@ -31,7 +31,14 @@ from .evaluate import EvalConfig, WorkUnit, default_methods, episodes_path, pars
 from .records import atomic_write_json, read_jsonl
 from .runner import Runner, make_runner
 
-__all__ = ["BenchPreset", "PRESETS", "get_preset", "run_bench", "package_versions", "RUN_FORMAT_VERSION"]
+__all__ = [
+    "BenchPreset",
+    "PRESETS",
+    "get_preset",
+    "run_bench",
+    "package_versions",
+    "RUN_FORMAT_VERSION",
+]
 
 RUN_FORMAT_VERSION = 1
 
@@ -118,11 +125,24 @@ PRESETS: dict[str, BenchPreset] = {
     # `make bench`: three contact-rich cases where fixed horizons differ in success (see README).
     "quick": BenchPreset(
         name="quick",
-        cases=(("peg-insert-side-v3", "clean"), ("pick-place-v3", "perturbed"), ("push-v3", "perturbed")),
+        cases=(
+            ("peg-insert-side-v3", "clean"),
+            ("pick-place-v3", "perturbed"),
+            ("push-v3", "perturbed"),
+        ),
         demos_per_task=40,
-        train={"steps": 3000},
+        train={"steps": 2500},
         episodes=50,
-        methods=("fixed-1", "fixed-2", "fixed-4", "fixed-8", "fixed-16", "dvac-alpha1", "dvac-alpha2", "dvac-alpha3"),
+        methods=(
+            "fixed-1",
+            "fixed-2",
+            "fixed-4",
+            "fixed-8",
+            "fixed-16",
+            "dvac-alpha1",
+            "dvac-alpha2",
+            "dvac-alpha3",
+        ),
         max_episode_steps=300,
     ),
     # Hours: MT10 plus harder tasks, clean and perturbed, a multi-task policy, 3 training seeds.
@@ -131,9 +151,20 @@ PRESETS: dict[str, BenchPreset] = {
         cases=tuple(
             (task, condition)
             for task in (
-                "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
-                "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
-                "assembly-v3", "hammer-v3", "disassemble-v3", "pick-out-of-hole-v3",
+                "reach-v3",
+                "push-v3",
+                "pick-place-v3",
+                "door-open-v3",
+                "drawer-open-v3",
+                "drawer-close-v3",
+                "button-press-topdown-v3",
+                "peg-insert-side-v3",
+                "window-open-v3",
+                "window-close-v3",
+                "assembly-v3",
+                "hammer-v3",
+                "disassemble-v3",
+                "pick-out-of-hole-v3",
             )
             for condition in ("clean", "perturbed")
         ),
@@ -154,7 +185,18 @@ def get_preset(name: str) -> BenchPreset:
 
 
 def package_versions() -> dict[str, str]:
-    names = ["dvac", "numpy", "torch", "metaworld", "mujoco", "gymnasium", "pyarrow", "safetensors", "scipy", "matplotlib"]
+    names = [
+        "dvac",
+        "numpy",
+        "torch",
+        "metaworld",
+        "mujoco",
+        "gymnasium",
+        "pyarrow",
+        "safetensors",
+        "scipy",
+        "matplotlib",
+    ]
     out = {"python": sys.version.split()[0], "platform": platform.platform()}
     for n in names:
         try:
@@ -171,7 +213,9 @@ def _check_writable(run_dir: Path) -> None:
         probe.write_text("ok")
         probe.unlink()
     except OSError as err:
-        raise ValueError(f"run directory {str(run_dir)!r} is not writable: {err.strerror or err}") from err
+        raise ValueError(
+            f"run directory {str(run_dir)!r} is not writable: {err.strerror or err}"
+        ) from err
 
 
 def _checkpoint_name(preset: BenchPreset, task: str | None, seed: int) -> str:
@@ -182,7 +226,9 @@ def _log(message: str) -> None:
     print(f"[dvac] {message}", file=sys.stderr, flush=True)
 
 
-def prepare_data(preset: BenchPreset, run_dir: Path, *, redo: bool = False, progress: bool = True) -> dict[str, Path]:
+def prepare_data(
+    preset: BenchPreset, run_dir: Path, *, redo: bool = False, progress: bool = True
+) -> dict[str, Path]:
     """Collect (or reuse) each task's demonstrations; returns task -> dataset directory."""
     from .data import collect
 
@@ -190,14 +236,27 @@ def prepare_data(preset: BenchPreset, run_dir: Path, *, redo: bool = False, prog
     for i, task in enumerate(preset.tasks):
         path = run_dir / "data" / task
         _log(f"demonstrations for {task}: {path}")
-        collect(task, preset.demos_per_task, seed=1000 * i, action_noise_std=preset.demo_action_noise,
-                out_dir=path, overwrite=redo, progress=progress)
+        collect(
+            task,
+            preset.demos_per_task,
+            seed=1000 * i,
+            action_noise_std=preset.demo_action_noise,
+            out_dir=path,
+            overwrite=redo,
+            progress=progress,
+        )
         out[task] = path
     return out
 
 
-def train_policies(preset: BenchPreset, run_dir: Path, datasets: dict[str, Path], *, redo: bool = False,
-                   progress: bool = True) -> dict[tuple[str, int], Path]:
+def train_policies(
+    preset: BenchPreset,
+    run_dir: Path,
+    datasets: dict[str, Path],
+    *,
+    redo: bool = False,
+    progress: bool = True,
+) -> dict[tuple[str, int], Path]:
     """Train (or reuse) the policies; returns (task, train seed) -> checkpoint directory."""
     from .data import concatenate_datasets, load_dataset
     from .policy import PolicyConfig
@@ -213,33 +272,57 @@ def train_policies(preset: BenchPreset, run_dir: Path, datasets: dict[str, Path]
         for seed in preset.train_seeds:
             name = _checkpoint_name(preset, group_task, seed)
             path = run_dir / "checkpoints" / name
-            policy_config = PolicyConfig(obs_dim=dataset.observations.shape[1], action_dim=dataset.actions.shape[1],
-                                         num_tasks=len(dataset.tasks), num_steps=preset.num_steps,
-                                         **preset.policy)
+            policy_config = PolicyConfig(
+                obs_dim=dataset.observations.shape[1],
+                action_dim=dataset.actions.shape[1],
+                num_tasks=len(dataset.tasks),
+                num_steps=preset.num_steps,
+                **preset.policy,
+            )
             train_config = TrainConfig.preset(preset.train_preset, **{**preset.train, "seed": seed})
-            _log(f"training {name} on {len(dataset.observations)} frames of {', '.join(tasks)}: {path}")
-            result = train(dataset, policy_config, train_config, path, progress=progress, overwrite=redo)
-            _log(f"  {'reused' if result.reused else 'trained'}: final loss {result.final_loss:.4f}, "
-                 f"{result.samples_per_s:.0f} samples/s, {result.num_parameters / 1e6:.2f}M parameters")
+            _log(
+                f"training {name} on {len(dataset.observations)} frames of {', '.join(tasks)}: {path}"
+            )
+            result = train(
+                dataset, policy_config, train_config, path, progress=progress, overwrite=redo
+            )
+            _log(
+                f"  {'reused' if result.reused else 'trained'}: final loss {result.final_loss:.4f}, "
+                f"{result.samples_per_s:.0f} samples/s, {result.num_parameters / 1e6:.2f}M parameters"
+            )
             for t in tasks:
                 checkpoints[(t, seed)] = path
     return checkpoints
 
 
-def evaluation_units(preset: BenchPreset, run_dir: Path, checkpoints: dict[tuple[str, int], Path]) -> list[WorkUnit]:
+def evaluation_units(
+    preset: BenchPreset, run_dir: Path, checkpoints: dict[tuple[str, int], Path]
+) -> list[WorkUnit]:
     from .envs import evaluation_seeds
 
     seeds = tuple(evaluation_seeds(preset.episodes))
-    eval_cfg = dataclasses.asdict(EvalConfig(num_envs=preset.num_envs, num_steps=preset.num_steps))
+    eval_cfg = dataclasses.asdict(
+        EvalConfig(
+            num_envs=preset.num_envs, num_steps=preset.num_steps, tail=min(5, preset.num_steps)
+        )
+    )
     units = []
     for task, condition in preset.cases:
         for train_seed in preset.train_seeds:
             for method in preset.methods:
-                units.append(WorkUnit(
-                    run_dir=str(run_dir), checkpoint=str(checkpoints[(task, train_seed)]), task=task,
-                    condition=condition, method=parse_method(method).name, seeds=seeds,
-                    env={"max_episode_steps": preset.max_episode_steps}, eval=eval_cfg, train_seed=train_seed,
-                ))
+                units.append(
+                    WorkUnit(
+                        run_dir=str(run_dir),
+                        checkpoint=str(checkpoints[(task, train_seed)]),
+                        task=task,
+                        condition=condition,
+                        method=parse_method(method).name,
+                        seeds=seeds,
+                        env={"max_episode_steps": preset.max_episode_steps},
+                        eval=eval_cfg,
+                        train_seed=train_seed,
+                    )
+                )
     return units
 
 
@@ -255,7 +338,10 @@ class _EpisodeProgress:
 
     def counts(self) -> tuple[int, int]:
         done = succ = 0
-        for path in {episodes_path(u.run_dir, u.task, u.condition, u.method, u.train_seed) for u in self.units}:
+        for path in {
+            episodes_path(u.run_dir, u.task, u.condition, u.method, u.train_seed)
+            for u in self.units
+        }:
             recs = read_jsonl(path)
             done += len(recs)
             succ += sum(bool(r.get("success")) for r in recs)
@@ -316,8 +402,10 @@ def run_bench(
     units = evaluation_units(preset, run_dir, checkpoints)
     write_run_manifest(run_dir, preset, units)
     n_workers = preset.workers if workers is None else workers
-    _log(f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with {n_workers} worker(s): "
-         f"{run_dir / 'episodes'}")
+    _log(
+        f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with {n_workers} worker(s): "
+        f"{run_dir / 'episodes'}"
+    )
     evaluate_units(units, runner_factory(n_workers), progress=progress)
     write_run_manifest(run_dir, preset, units, wall_time_s=time.time() - started)
     from .analysis import load_run, summarize, write_summary
@@ -334,12 +422,15 @@ def run_bench(
     return summary
 
 
-def write_run_manifest(run_dir: Path, preset: BenchPreset, units: list[WorkUnit], *,
-                       wall_time_s: float | None = None) -> None:
+def write_run_manifest(
+    run_dir: Path, preset: BenchPreset, units: list[WorkUnit], *, wall_time_s: float | None = None
+) -> None:
     """run.json: what the run is, what it expects, and measured timing (policy latency from the episodes)."""
     latency, calls = 0.0, 0
     for u in units:
-        for rec in read_jsonl(episodes_path(u.run_dir, u.task, u.condition, u.method, u.train_seed)):
+        for rec in read_jsonl(
+            episodes_path(u.run_dir, u.task, u.condition, u.method, u.train_seed)
+        ):
             latency += float(rec.get("inference_time_s", 0.0))
             calls += int(rec.get("policy_calls", 0))
     manifest = {
@@ -348,8 +439,13 @@ def write_run_manifest(run_dir: Path, preset: BenchPreset, units: list[WorkUnit]
         "config": preset.to_dict(),
         "versions": package_versions(),
         "expected_units": [
-            {"task": u.task, "condition": u.condition, "method": u.method, "seeds": list(u.seeds),
-             "train_seed": u.train_seed}
+            {
+                "task": u.task,
+                "condition": u.condition,
+                "method": u.method,
+                "seeds": list(u.seeds),
+                "train_seed": u.train_seed,
+            }
             for u in units
         ],
         # MetaWorld's control period: frame_skip 5 x MuJoCo timestep 0.0025 s = 12.5 ms.
@@ -367,12 +463,20 @@ def write_eval_manifest(cmd: Any) -> tuple[list[WorkUnit], BenchPreset]:
 
     checkpoint = Path(cmd.checkpoint)
     if not (checkpoint / "config.json").exists():
-        raise FileNotFoundError(f"checkpoint {str(checkpoint)!r} not found (expected {checkpoint / 'config.json'})")
+        raise FileNotFoundError(
+            f"checkpoint {str(checkpoint)!r} not found (expected {checkpoint / 'config.json'})"
+        )
     task = resolve_task(cmd.task)
     preset = BenchPreset(
-        name="eval", cases=((task, cmd.condition),), demos_per_task=1, episodes=cmd.episodes,
-        methods=tuple(parse_method(m).name for m in cmd.methods), max_episode_steps=cmd.max_episode_steps,
-        num_envs=cmd.num_envs, num_steps=cmd.num_steps, workers=cmd.workers,
+        name="eval",
+        cases=((task, cmd.condition),),
+        demos_per_task=1,
+        episodes=cmd.episodes,
+        methods=tuple(parse_method(m).name for m in cmd.methods),
+        max_episode_steps=cmd.max_episode_steps,
+        num_envs=cmd.num_envs,
+        num_steps=cmd.num_steps,
+        workers=cmd.workers,
     )
     run_dir = Path(cmd.run_dir)
     _check_writable(run_dir)
