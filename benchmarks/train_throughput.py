@@ -7,7 +7,7 @@ Euler steps, tail L = 5) for B = 1 and B = 8 observations. Prints samples/s, sec
 steps (and the projection to the default 5000 steps), and the median / 90th-percentile latency per
 chunk. Machines are noisy (shared CPUs especially): compare numbers from one run only.
 
-Run: ``python benchmarks/train_throughput.py [--steps 300] [--threads 2]``.
+Run: ``python benchmarks/train_throughput.py [--steps 300] [--threads 2] [--width 128 --depth 4]``.
 """
 
 from __future__ import annotations
@@ -93,10 +93,14 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=60)
     parser.add_argument("--length", type=int, default=150, help="frames per episode")
     parser.add_argument("--repeats", type=int, default=100, help="timed inference calls per batch")
+    parser.add_argument("--width", type=int, default=PolicyConfig(obs_dim=OBS_DIM).width)
+    parser.add_argument("--depth", type=int, default=PolicyConfig(obs_dim=OBS_DIM).depth)
     args = parser.parse_args()
 
     dataset = synthetic_dataset(args.episodes, args.length)
-    policy_config = PolicyConfig(obs_dim=OBS_DIM, action_dim=ACTION_DIM)
+    policy_config = PolicyConfig(
+        obs_dim=OBS_DIM, action_dim=ACTION_DIM, width=args.width, depth=args.depth
+    )
     train_config = TrainConfig(
         steps=args.steps,
         batch_size=args.batch_size,

@@ -74,8 +74,10 @@ DATASET_FORMAT = "dvac-demonstrations/1"
 DATA_FILE = "data.parquet"
 META_FILE = "meta.json"
 DEFAULT_ACTION_NOISE_STD = 0.1
-"""DART noise std of :func:`collect` (the expert still succeeds on >= 97 % of the benchmark
-tasks' layouts at this level; see the module's measurement notes in the project report)."""
+"""DART noise std of :func:`collect`. Measured on 100 layouts per task (500-step limit), the
+expert's success with this noise: peg-insert-side 0.86 (0.88 without noise), door-open 0.97,
+push 0.99, and 1.00 on pick-place, button-press-topdown, drawer-open, reach, assembly and
+hammer; 0.2 drops assembly to 0.86 and pick-place to 0.95."""
 _DART_STREAM = 0xDA27  # mixed into the layout seed for the noise RNG
 
 
@@ -378,9 +380,8 @@ def collect(
         "seed": int(seed),
         "action_noise_std": float(action_noise_std),
         "steps_after_success": int(steps_after_success),
-        "max_attempts": int(max_attempts),
         "env_config": config.to_dict(),
-    }
+    }  # what determines the contents (max_attempts only decides whether collect gives up)
     if _holds_anything(out_dir) and not overwrite:
         return _reuse(out_dir, request)
 
@@ -428,6 +429,7 @@ def collect(
         "storage": "Parquet via pyarrow (the storage format of LeRobot datasets), one row per frame",
         "tasks": [task],
         "request": request,
+        "max_attempts": int(max_attempts),
         "seed_scheme": (
             f"attempt i uses layout seed seed + i; training seeds are < {EVAL_SEED_BASE}, "
             f"evaluation seeds start at {EVAL_SEED_BASE} (dvac.bench.envs.evaluation_seeds)"

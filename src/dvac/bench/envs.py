@@ -15,6 +15,9 @@ and fixes MetaWorld's traps:
 * MetaWorld never terminates; here ``terminated`` is True at the first success when
   ``EnvConfig.terminate_on_success`` (the default).
 * Observations are MetaWorld's 39-dim state vectors (no rendering: it is slow on CPU).
+* The physics is stepped one MuJoCo substep at a time so that the phase labeler sees every
+  substep's contacts (:func:`dvac.bench.phases.PhaseLabeler.observe_substep`); the trajectory
+  is bit-identical to MetaWorld's own ``mj_step(nstep=5)``.
 
 Conditions (:data:`CONDITIONS`), each driven by its own RNG seeded from the layout seed, so the
 layout of seed s is the same under every condition:
@@ -34,7 +37,10 @@ layout of seed s is the same under every condition:
   penetrate the robot or another object, or take a goal outside MetaWorld's goal space or an
   object out of the hand's reach (16 evenly spaced directions are tried, in random order). It
   is applied at the start of a step, before that step's action is simulated, so the step's
-  observation already shows it; ``info["perturbed"]`` is True on that step and ``info["perturbation"]`` describes it.
+  observation already shows it; ``info["perturbed"]`` is True on that step and
+  ``info["perturbation"]`` describes it. A displacement that stays impossible all episode
+  (disassemble's nut cannot leave its peg sideways) never happens: the summary's
+  ``perturbation`` is then None.
 * ``"actuation_noise"``: i.i.d. Gaussian noise (``actuation_noise_std``) is added to every
   commanded action, and the result is clipped to the action space before it is executed.
 * ``"obs_noise"``: i.i.d. Gaussian noise (``obs_noise_std``) is added to every returned
@@ -186,19 +192,28 @@ class EnvConfig:
     condition: str = "clean"
     """One of :data:`CONDITIONS`."""
     max_episode_steps: int = 300
-    """Truncation limit, <= 500 (MetaWorld's own limit). 300 leaves the scripted experts of the
-    benchmark tasks room to succeed under DART noise (measured: see the data module report)."""
+    """Truncation limit, <= 500 (MetaWorld's own limit). Measured with the scripted experts
+    (100 layouts each): at 300 steps every benchmark task keeps its 500-step success rate
+    within 1 point clean and within 5 points under DART noise 0.1 (peg-insert-side: 0.87 vs
+    0.88 clean, 0.81 vs 0.86 noisy; its slowest successes take 350-400 steps)."""
     perturbation_magnitude: float = 0.05
     """``perturbed`` only: horizontal displacement in metres (> 0, at most 0.2)."""
-    perturbation_step_range: tuple[int, int] = (15, 40)
+    perturbation_step_range: tuple[int, int] = (5, 15)
     """``perturbed`` only: the displacement is scheduled at a step drawn uniformly from this
-    inclusive range (0-based step index), i.e. during the approach to the object for most
-    tasks (scripted experts first touch the object after 18-75 steps)."""
+    inclusive range (0-based step index): during the approach, before the scripted experts
+    start closing on their objects (after 14-40 steps). Later displacements leave even the
+    closed-loop expert unable to recover, because it is already closing its fingers on thin
+    air: with (15, 30) its success falls to 0.50 on pick-place, 0.26 on assembly and 0.64 on
+    hammer, against >= 0.96 with (5, 15) on every benchmark task except peg-insert-side
+    (0.86, its clean rate)."""
     actuation_noise_std: float = 0.1
-    """``actuation_noise`` only: std of the Gaussian noise added to each action entry."""
-    obs_noise_std: float = 0.01
+    """``actuation_noise`` only: std of the Gaussian noise added to each action entry (the
+    experts keep >= 0.96 success on the benchmark tasks; 0.3 drops assembly to 0.60)."""
+    obs_noise_std: float = 0.005
     """``obs_noise`` only: std of the Gaussian noise added to each observation entry (metres
-    for positions)."""
+    for positions). At 0.005 the experts keep >= 0.90 success on the benchmark tasks except
+    peg-insert-side, whose high-gain insertion fails even at 0.001 (0.20); at 0.01 push and
+    assembly fail too (0.02, 0.16)."""
     terminate_on_success: bool = True
     """End the episode (``terminated=True``) at the first successful step."""
 
@@ -389,6 +404,7 @@ class MetaWorldEnv(gymnasium.Env):
         )
         self.action_space = gymnasium.spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
         self.labeler = PhaseLabeler(model)
+        _observe_substeps(self._mw, self.labeler)
         # reset() restores these: the fixture perturbation edits the model, and not every task's
         # reset_model() rewrites the positions it moved.
         self._initial_body_pos = model.body_pos.copy()
@@ -783,6 +799,28 @@ def _make_metaworld_env(task: str):
     env._freeze_rand_vec = False
     env.seeded_rand_vec = True
     return env
+
+
+def _observe_substeps(mw, labeler: PhaseLabeler) -> None:
+    """Make ``mw`` step its physics one MuJoCo step at a time and show each to ``labeler``.
+
+    Replaces (on this instance only) gymnasium's ``MujocoEnv._step_mujoco_simulation``, which
+    runs ``mj_step(model, data, nstep=n_frames)``: n single steps are the same computation, so
+    the trajectory is unchanged (tested bit for bit); the labeler sees every substep's contacts.
+    """
+    import mujoco
+
+    model, data = mw.model, mw.data
+
+    def step_mujoco_simulation(ctrl, n_frames) -> None:
+        data.ctrl[:] = ctrl
+        for _ in range(int(n_frames)):
+            mujoco.mj_step(model, data)
+            labeler.observe_substep(data)
+        # As gymnasium does: force-related quantities are not computed otherwise.
+        mujoco.mj_rnePostConstraint(model, data)
+
+    mw._step_mujoco_simulation = step_mujoco_simulation
 
 
 def _to_builtin(value):

@@ -78,7 +78,9 @@ class MethodSpec:
                 raise ValueError(f"a fixed method needs n >= 1, got n={self.n!r}")
         elif self.kind == "dvac":
             if (self.alpha is None) == (self.tau is None):
-                raise ValueError(f"a dvac method needs exactly one of alpha, tau; got alpha={self.alpha!r}, tau={self.tau!r}")
+                raise ValueError(
+                    f"a dvac method needs exactly one of alpha, tau; got alpha={self.alpha!r}, tau={self.tau!r}"
+                )
             dvac.DVACConfig(**self.rule_kwargs())  # validates the rule's parameters
         else:
             raise ValueError(f"method kind must be 'fixed' or 'dvac', got kind={self.kind!r}")
@@ -87,10 +89,19 @@ class MethodSpec:
     def name(self) -> str:
         if self.kind == "fixed":
             return f"fixed-{self.n}"
-        base = f"dvac-alpha{_fmt_number(self.alpha)}" if self.alpha is not None else f"dvac-tau{_fmt_number(self.tau)}"
+        base = (
+            f"dvac-alpha{_fmt_number(self.alpha)}"
+            if self.alpha is not None
+            else f"dvac-tau{_fmt_number(self.tau)}"
+        )
         extras = [
             f"{k}{v}"
-            for k, v, default in [("L", self.tail, 5), ("m", self.window, 5), ("nmin", self.n_min, 1), ("nmax", self.n_max, None)]
+            for k, v, default in [
+                ("L", self.tail, 5),
+                ("m", self.window, 5),
+                ("nmin", self.n_min, 1),
+                ("nmax", self.n_max, None),
+            ]
             if v != default
         ]
         return "-".join([base, *extras])
@@ -123,20 +134,33 @@ class MethodSpec:
     def check_chunk_size(self, chunk_size: int) -> None:
         """Raise when the method cannot run with chunks of ``chunk_size`` actions."""
         if self.kind == "fixed" and self.n > chunk_size:
-            raise ValueError(f"method {self.name!r} executes n={self.n} > the policy's chunk size H={chunk_size}")
+            raise ValueError(
+                f"method {self.name!r} executes n={self.n} > the policy's chunk size H={chunk_size}"
+            )
         if self.kind == "dvac" and self.n_max is not None and self.n_max > chunk_size:
-            raise ValueError(f"method {self.name!r} has N_max={self.n_max} > the policy's chunk size H={chunk_size}")
+            raise ValueError(
+                f"method {self.name!r} has N_max={self.n_max} > the policy's chunk size H={chunk_size}"
+            )
 
-    def build_executor(self, policy: dvac.ChunkPolicy, num_envs: int, *, record: bool = True) -> dvac.ChunkExecutor:
+    def build_executor(
+        self, policy: dvac.ChunkPolicy, num_envs: int, *, record: bool = True
+    ) -> dvac.ChunkExecutor:
         if self.kind == "fixed":
             return dvac.FixedHorizon(policy, self.n, num_envs=num_envs, record=record)
-        return dvac.DVACExecutor(policy, dvac.DVAC(**self.rule_kwargs(), num_envs=num_envs), num_envs=num_envs, record=record)
+        return dvac.DVACExecutor(
+            policy,
+            dvac.DVAC(**self.rule_kwargs(), num_envs=num_envs),
+            num_envs=num_envs,
+            record=record,
+        )
 
 
 def parse_method(name: str) -> MethodSpec:
     """Parse ``fixed-8``, ``dvac-alpha2``, ``dvac-tau0.01`` (optionally ``-L5 -m5 -nmin1 -nmax16`` suffixes)."""
     if not isinstance(name, str):
-        raise ValueError(f"method must be a string such as 'fixed-8' or 'dvac-alpha2', got {name!r}")
+        raise ValueError(
+            f"method must be a string such as 'fixed-8' or 'dvac-alpha2', got {name!r}"
+        )
     name = name.strip()
     options: dict[str, Any] = {}
     for key, attr in [("L", "tail"), ("m", "window"), ("nmin", "n_min"), ("nmax", "n_max")]:
@@ -187,7 +211,9 @@ class EvalConfig:
             if not isinstance(value, int) or isinstance(value, bool) or value < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {name}={value!r}")
         if not 2 <= self.tail <= self.num_steps:
-            raise ValueError(f"tail must satisfy 2 <= tail <= num_steps={self.num_steps}, got tail={self.tail}")
+            raise ValueError(
+                f"tail must satisfy 2 <= tail <= num_steps={self.num_steps}, got tail={self.tail}"
+            )
 
 
 @dataclass(frozen=True)
@@ -232,7 +258,9 @@ class UnitResult:
     inference_time_s: float
 
 
-def episodes_path(run_dir: str | Path, task: str, condition: str, method: str, train_seed: int = 0) -> Path:
+def episodes_path(
+    run_dir: str | Path, task: str, condition: str, method: str, train_seed: int = 0
+) -> Path:
     """``RUN_DIR/episodes/<task>__<condition>__<method>[__s<train_seed>].jsonl`` (no suffix for seed 0)."""
     suffix = f"__s{train_seed}" if train_seed else ""
     return Path(run_dir) / "episodes" / f"{task}__{condition}__{method}{suffix}.jsonl"
@@ -243,7 +271,9 @@ def _noise_for(seed: int, step: int, shape: tuple[int, int]) -> np.ndarray:
     return np.random.default_rng([seed, step, 0xF10]).standard_normal(shape).astype(np.float32)
 
 
-def run_unit(unit: WorkUnit, *, on_episode: Callable[[dict[str, Any]], None] | None = None) -> UnitResult:
+def run_unit(
+    unit: WorkUnit, *, on_episode: Callable[[dict[str, Any]], None] | None = None
+) -> UnitResult:
     """Run (or resume) one unit; each finished episode is appended to its JSON-lines file at once."""
     import torch
 
@@ -254,7 +284,9 @@ def run_unit(unit: WorkUnit, *, on_episode: Callable[[dict[str, Any]], None] | N
     torch.set_num_threads(cfg.torch_threads)
     method = parse_method(unit.method)
     env_config = EnvConfig(task=unit.task, condition=unit.condition, **unit.env)
-    path = episodes_path(unit.run_dir, env_config.task, unit.condition, method.name, unit.train_seed)
+    path = episodes_path(
+        unit.run_dir, env_config.task, unit.condition, method.name, unit.train_seed
+    )
     recorded = read_jsonl(path)
     done = {int(r["seed"]) for r in recorded}
     todo = deque(s for s in unit.seeds if s not in done)
@@ -302,8 +334,11 @@ def run_unit(unit: WorkUnit, *, on_episode: Callable[[dict[str, Any]], None] | N
             for j, slot in enumerate(active):
                 if executor.needs_chunk[slot]:
                     noise[j] = _noise_for(seed_of[slot], int(steps[j]), (horizon, action_dim))
-            batch = {"observation": obs[active].astype(np.float32), "prev_observation": prev_obs[active].astype(np.float32),
-                     "noise": noise}
+            batch = {
+                "observation": obs[active].astype(np.float32),
+                "prev_observation": prev_obs[active].astype(np.float32),
+                "noise": noise,
+            }
             if task_index is not None:
                 batch["task_index"] = np.full(len(active), task_index, dtype=np.int64)
             calls_before = executor.policy_calls[active].copy()
@@ -322,8 +357,17 @@ def run_unit(unit: WorkUnit, *, on_episode: Callable[[dict[str, Any]], None] | N
                 prev_obs[slot] = obs[slot]
                 obs[slot] = next_obs
                 if terminated or truncated:
-                    rec = _episode_record(unit, env_config, method, horizon, executor, int(slot), info["episode_summary"],
-                                          float(inference_s[slot]), float(sim_s[slot]))
+                    rec = _episode_record(
+                        unit,
+                        env_config,
+                        method,
+                        horizon,
+                        executor,
+                        int(slot),
+                        info["episode_summary"],
+                        float(inference_s[slot]),
+                        float(sim_s[slot]),
+                    )
                     append_jsonl(path, [rec])
                     new_records += 1
                     successes += int(rec["success"])
@@ -335,11 +379,22 @@ def run_unit(unit: WorkUnit, *, on_episode: Callable[[dict[str, Any]], None] | N
     finally:
         for env in envs:
             env.close()
-    return UnitResult(unit.key, new_records, len(unit.seeds), successes, total_calls, total_inference)
+    return UnitResult(
+        unit.key, new_records, len(unit.seeds), successes, total_calls, total_inference
+    )
 
 
-def _episode_record(unit: WorkUnit, env_config: Any, method: MethodSpec, horizon: int, executor: dvac.ChunkExecutor,
-                    slot: int, summary: Any, inference_s: float, sim_s: float) -> dict[str, Any]:
+def _episode_record(
+    unit: WorkUnit,
+    env_config: Any,
+    method: MethodSpec,
+    horizon: int,
+    executor: dvac.ChunkExecutor,
+    slot: int,
+    summary: Any,
+    inference_s: float,
+    sim_s: float,
+) -> dict[str, Any]:
     decisions = executor.pop_records(slot)
     return {
         "task": env_config.task,
@@ -350,7 +405,9 @@ def _episode_record(unit: WorkUnit, env_config: Any, method: MethodSpec, horizon
         "train_seed": int(unit.train_seed),
         "success": bool(summary.success),
         "steps": int(summary.length),
-        "steps_to_success": None if summary.first_success_step is None else int(summary.first_success_step) + 1,
+        "steps_to_success": None
+        if summary.first_success_step is None
+        else int(summary.first_success_step) + 1,
         "policy_calls": int(executor.policy_calls[slot]),
         "nfe": int(executor.nfe[slot]),
         "exec_lengths": [int(n) for n in executor.exec_lengths[slot]],
@@ -380,5 +437,7 @@ def _task_index(checkpoint: str, task: str, num_tasks: int) -> int | None:
     config = json.loads((Path(checkpoint) / "config.json").read_text())
     tasks = config.get("tasks") or config.get("metadata", {}).get("tasks")
     if not tasks or task not in tasks:
-        raise ValueError(f"checkpoint {checkpoint} is multi-task but does not list task {task!r} (tasks={tasks})")
+        raise ValueError(
+            f"checkpoint {checkpoint} is multi-task but does not list task {task!r} (tasks={tasks})"
+        )
     return list(tasks).index(task)

@@ -43,7 +43,10 @@ threshold 0.01 is 1 mm of finger travel per step. Measured on scripted experts, 
 the fingers by 0.4-7 mm per step, while the contact jitter of a held object stays below 0.7 mm.
 
 Contacts are counted as MuJoCo reports them; the Sawyer finger geoms have a 1 mm margin, so
-"touching" means "within 1 mm".
+"touching" means "within 1 mm". Rules 1 and 2 look at the contacts after *every* physics substep
+of the control step (MetaWorld runs 5 MuJoCo steps of 2.5 ms per control step; the environment
+feeds them to :meth:`PhaseLabeler.observe_substep`), because an impact can start and end
+between two control steps: the drawer-open expert hits the handle and the drawer coasts on.
 
 Post-processing per episode (:func:`smooth_phase_labels`): interior runs of at most ``gap``
 MOVING steps between OPERATING steps are filled, then every OPERATING step is widened by
@@ -102,8 +105,10 @@ class RawPhase:
 class PhaseLabeler:
     """Per-step raw OPERATING labels for one MuJoCo model (see the module docstring).
 
-    Stateful only through the previous gripper opening (rule 3): call :meth:`reset` after every
-    environment reset, then :meth:`label` once after every step.
+    Stateful through the previous gripper opening (rule 3) and the contacts accumulated over the
+    current control step's substeps: call :meth:`reset` after every environment reset,
+    optionally :meth:`observe_substep` after every physics substep, and :meth:`label` once
+    after every control step.
 
     Args:
         model: the ``mujoco.MjModel`` of a MetaWorld Sawyer scene.
@@ -132,10 +137,13 @@ class PhaseLabeler:
         self._finger_body_ids = tuple(_body_id(model, name) for name in FINGER_BODIES)
         self._pad_body_ids = tuple(_body_id(model, name) for name in PAD_BODIES)
         self._previous_opening: float | None = None
+        self._substep_constrained = False
+        self._substep_engaging = False
 
     def reset(self, data) -> None:
-        """Remember the gripper opening of the episode's initial state."""
+        """Start an episode: remember its initial gripper opening, forget substep contacts."""
         self._previous_opening = self.gripper_opening(data)
+        self._substep_constrained = self._substep_engaging = False
 
     def gripper_opening(self, data) -> float:
         """Normalised gripper opening in [0, 1], as in MetaWorld's observation ``obs[3]``."""
@@ -157,8 +165,20 @@ class PhaseLabeler:
         selected = geom_mask[pairs]
         return bool(np.any((gripper[:, 0] & selected[:, 1]) | (gripper[:, 1] & selected[:, 0])))
 
+    def observe_substep(self, data) -> None:
+        """Accumulate the contacts of an intermediate physics substep (rules 1 and 2).
+
+        MetaWorld runs 5 MuJoCo steps per control step; an impact can begin and end between two
+        control steps (the drawer expert *hits* the handle and the drawer coasts), so the
+        environment calls this after every substep and :meth:`label` ORs the accumulated
+        contacts with those of the final state.
+        """
+        touching_constrained, engaging_free = self._contact_rules(data)
+        self._substep_constrained |= touching_constrained
+        self._substep_engaging |= engaging_free
+
     def label(self, data, object_points: np.ndarray) -> RawPhase:
-        """Raw phase of the state in ``data`` (call after each step, after :meth:`reset`).
+        """Raw phase of the control step that ended in ``data`` (call once per step).
 
         Args:
             data: the ``mujoco.MjData`` after the step.
@@ -166,28 +186,10 @@ class PhaseLabeler:
                 rule 3 (MetaWorld's ``_get_pos_objects()`` reshaped to ``(K, 3)``).
         """
         object_points = np.asarray(object_points, dtype=np.float64).reshape(-1, 3)
-        pairs = _contact_pairs(data)
-        touching_constrained = False
-        engaging_free = False
-        if pairs.shape[0] > 0:
-            roles = self.geom_role[pairs]  # (ncon, 2)
-            gripper = roles == ROLE_GRIPPER
-            with_gripper = gripper[:, 0] ^ gripper[:, 1]
-            # The non-gripper geom of every gripper contact.
-            partners = np.where(gripper[:, 0], pairs[:, 1], pairs[:, 0])[with_gripper]
-            partner_roles = self.geom_role[partners]
-            touching_constrained = bool(np.any(partner_roles == ROLE_CONSTRAINED_OBJECT))
-            held_objects = np.unique(
-                self.geom_free_owner[partners[partner_roles == ROLE_FREE_OBJECT]]
-            )
-            owners = self.geom_free_owner[pairs]  # (ncon, 2)
-            for owner in held_objects:
-                in_object = owners == owner
-                crossing = in_object[:, 0] ^ in_object[:, 1]
-                outside = np.where(in_object[:, 0], pairs[:, 1], pairs[:, 0])[crossing]
-                if np.any(self.geom_role[outside] != ROLE_GRIPPER):
-                    engaging_free = True
-                    break
+        touching_constrained, engaging_free = self._contact_rules(data)
+        touching_constrained |= self._substep_constrained
+        engaging_free |= self._substep_engaging
+        self._substep_constrained = self._substep_engaging = False
 
         opening = self.gripper_opening(data)
         previous = self._previous_opening
@@ -204,6 +206,30 @@ class PhaseLabeler:
             actuating_near_object=actuating_near,
             gripper_opening=opening,
         )
+
+    def _contact_rules(self, data) -> tuple[bool, bool]:
+        """(rule 1, rule 2) for the contacts currently in ``data``."""
+        pairs = _contact_pairs(data)
+        if pairs.shape[0] == 0:
+            return False, False
+        roles = self.geom_role[pairs]  # (ncon, 2)
+        gripper = roles == ROLE_GRIPPER
+        with_gripper = gripper[:, 0] ^ gripper[:, 1]
+        if not with_gripper.any():
+            return False, False
+        # The non-gripper geom of every gripper contact.
+        partners = np.where(gripper[:, 0], pairs[:, 1], pairs[:, 0])[with_gripper]
+        partner_roles = self.geom_role[partners]
+        touching_constrained = bool(np.any(partner_roles == ROLE_CONSTRAINED_OBJECT))
+        held_objects = np.unique(self.geom_free_owner[partners[partner_roles == ROLE_FREE_OBJECT]])
+        owners = self.geom_free_owner[pairs]  # (ncon, 2)
+        for owner in held_objects:
+            in_object = owners == owner
+            crossing = in_object[:, 0] ^ in_object[:, 1]
+            outside = np.where(in_object[:, 0], pairs[:, 1], pairs[:, 0])[crossing]
+            if np.any(self.geom_role[outside] != ROLE_GRIPPER):
+                return touching_constrained, True
+        return touching_constrained, False
 
 
 def classify_geoms(model) -> tuple[np.ndarray, np.ndarray]:

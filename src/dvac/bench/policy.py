@@ -286,7 +286,9 @@ def compute_normalization_stats(
     )
 
 
-def normalize_observations(obs: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+def normalize_observations(
+    obs: torch.Tensor, mean: torch.Tensor, std: torch.Tensor
+) -> torch.Tensor:
     """Standardise observations: ``(obs - mean) / std``.
 
     Shapes: obs (..., O); mean, std (O,) -> (..., O).
@@ -301,7 +303,9 @@ def _action_center_and_half_range(
     # shifted to 0 but not scaled, so a sampler excursion there is not blown up on the way out.
     center = 0.5 * (high + low)
     half_range = 0.5 * (high - low)
-    half_range = torch.where(half_range < _DEGENERATE_SCALE, torch.ones_like(half_range), half_range)
+    half_range = torch.where(
+        half_range < _DEGENERATE_SCALE, torch.ones_like(half_range), half_range
+    )
     return center, half_range
 
 
@@ -493,7 +497,9 @@ class FlowPolicy(nn.Module):
             nn.SiLU(),
             nn.Linear(width, width),
         )
-        self.task_embedding = nn.Embedding(config.num_tasks, width) if config.num_tasks > 1 else None
+        self.task_embedding = (
+            nn.Embedding(config.num_tasks, width) if config.num_tasks > 1 else None
+        )
         self.time_encoder = nn.Sequential(
             nn.Linear(width, width), nn.SiLU(), nn.Linear(width, width)
         )
@@ -554,7 +560,9 @@ class FlowPolicy(nn.Module):
         features = normalize_observations(obs, self.obs_mean, self.obs_std)
         if config.use_prev_obs:
             if prev_obs is None:
-                raise ValueError("prev_obs is required: the policy was built with use_prev_obs=True")
+                raise ValueError(
+                    "prev_obs is required: the policy was built with use_prev_obs=True"
+                )
             if prev_obs.shape != obs.shape:
                 raise ValueError(
                     f"prev_obs must have the shape of obs {tuple(obs.shape)}, "
@@ -754,7 +762,9 @@ class FlowChunkPolicy:
         prev_tensor = None
         if config.use_prev_obs:
             if prev_obs is None:
-                raise ValueError("prev_obs is required: the policy was built with use_prev_obs=True")
+                raise ValueError(
+                    "prev_obs is required: the policy was built with use_prev_obs=True"
+                )
             prev_tensor = _as_float_tensor("prev_obs", prev_obs, obs_array.shape)
         task_tensor = None
         if config.num_tasks > 1:
@@ -858,7 +868,9 @@ def save_checkpoint(
             )
     directory = Path(path)
     directory.mkdir(parents=True, exist_ok=True)
-    tensors = {name: tensor.detach().cpu().contiguous() for name, tensor in model.state_dict().items()}
+    tensors = {
+        name: tensor.detach().cpu().contiguous() for name, tensor in model.state_dict().items()
+    }
     _write_atomically(
         directory / CHECKPOINT_WEIGHTS_FILE,
         lambda temp: save_file(tensors, str(temp), metadata={"format": _CHECKPOINT_FORMAT}),

@@ -78,11 +78,13 @@ TRAIN_RESULT_FILE = "train_result.json"
 class TrainConfig:
     """Optimisation settings of :func:`train` (frozen, validated). Presets: :data:`TRAIN_PRESETS`."""
 
-    steps: int = 5000
+    steps: int = 4000
     """Optimizer steps."""
 
-    batch_size: int = 128
-    """(observation, chunk) pairs per step, drawn uniformly with replacement from all frames."""
+    batch_size: int = 96
+    """(observation, chunk) pairs per step, drawn uniformly with replacement from all frames.
+    96 x 4000 steps fits the "one task in <= 5 minutes on 2 CPU cores" budget (measured
+    1400-1550 pairs/s for the default 1.0M-parameter policy: 62-68 s per 1000 steps)."""
 
     learning_rate: float = 3e-4
     """Peak AdamW learning rate (reached at the end of the warmup)."""
@@ -381,7 +383,12 @@ def _read_finished_run(
     result_path = out_dir / TRAIN_RESULT_FILE
     if not result_path.is_file():
         return None
-    document = json.loads(result_path.read_text())
+    try:
+        document = json.loads(result_path.read_text())
+    except ValueError as error:  # written atomically, so this is damage, not an interrupted run
+        raise ValueError(
+            f"corrupt {result_path}: {error}; pass overwrite=True to retrain there"
+        ) from error
     mismatches = []
     if document.get("policy_config") != policy_config.to_dict():
         mismatches.append("policy_config")
@@ -521,6 +528,7 @@ def _optimise(
         _param_groups(model, train_config.weight_decay),
         lr=learning_rate_at(0, train_config),
         betas=(train_config.adam_beta1, train_config.adam_beta2),
+        foreach=True,  # one multi-tensor update instead of a Python loop over ~70 tensors
     )
     params = list(model.parameters())
     ema_params = list(ema_model.parameters())
