@@ -12,6 +12,7 @@ import pytest
 
 import dvac
 from dvac.bench import analysis as A
+from dvac.bench.records import to_jsonable
 from dvac.bench.stats import mcnemar_exact, point_biserial, wilson_interval
 
 H = 4  # chunk size of the hand-made runs
@@ -139,7 +140,7 @@ def test_write_summary_is_strict_json(tiny_run: Path) -> None:
     assert path == tiny_run / "summary.json"
     text = path.read_text()
     assert "NaN" not in text
-    assert json.loads(text) == json.loads(json.dumps(A._jsonable(A.summarize(run))))
+    assert json.loads(text) == json.loads(json.dumps(to_jsonable(A.summarize(run))))
     assert not list(tiny_run.glob(".summary.json.*"))  # no temp file left behind
 
 

@@ -12,6 +12,7 @@ import pytest
 
 from dvac.bench import analysis as A
 from dvac.bench import report as R
+from dvac.bench.records import to_jsonable
 
 METHODS = {
     "fixed-4": {"kind": "fixed", "n": 4},
@@ -62,7 +63,7 @@ def test_report_writes_and_references_every_figure(report: tuple[Path, R.ReportP
 def test_report_tables_and_headlines_come_from_the_data(report: tuple[Path, R.ReportPaths]) -> None:
     run_dir, paths = report
     summary = json.loads(paths.summary.read_text())
-    assert summary == json.loads(json.dumps(A._jsonable(A.summarize(A.load_run(run_dir)))))
+    assert summary == json.loads(json.dumps(to_jsonable(A.summarize(A.load_run(run_dir)))))
     assert json.loads(paths.analysis.read_text())["sweep"]
     markdown = paths.markdown.read_text()
     for heading in ("## Headline", "## Summary", "## Paired breakdown", "## Phase-label sanity",

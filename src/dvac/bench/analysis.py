@@ -34,7 +34,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,6 +41,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from .records import atomic_write_json, to_jsonable
 from .stats import (
     correlation_degeneracy,
     neg_log10,
@@ -77,9 +77,6 @@ __all__ = [
     "phase_label_stats",
     "online_consistency",
     "analyze",
-    "write_json_atomic",
-    "write_text_atomic",
-    "publish_atomic",
     "write_synthetic_run",
 ]
 
@@ -426,63 +423,6 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
 # --------------------------------------------------------------------------------------------------
 
 
-def _jsonable(value: Any) -> Any:
-    """Recursively convert NumPy scalars/arrays and tuples to JSON types; nan and inf become null."""
-    if isinstance(value, Mapping):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, Path):
-        return str(value)
-    return value
-
-
-def _current_umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def publish_atomic(tmp: str | os.PathLike[str], path: str | os.PathLike[str]) -> Path:
-    """Move a finished temp file onto ``path`` in one step, with ordinary (umask) permissions.
-
-    ``tempfile.mkstemp`` creates files readable by the owner only; results are meant to be shared.
-    """
-    os.chmod(tmp, 0o666 & ~_current_umask())
-    os.replace(tmp, path)
-    return Path(path)
-
-
-def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
-    """Write ``text`` to ``path`` atomically (temp file in the same directory, then ``os.replace``)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-        return publish_atomic(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def write_json_atomic(path: str | os.PathLike[str], data: Any) -> Path:
-    """Write ``data`` as JSON to ``path`` atomically (see :func:`write_text_atomic`).
-
-    NaN and infinities are written as ``null`` so that the file is strict JSON.
-    """
-    return write_text_atomic(path, json.dumps(_jsonable(data), indent=2, allow_nan=False) + "\n")
-
-
 # --------------------------------------------------------------------------------------------------
 # Summary
 # --------------------------------------------------------------------------------------------------
@@ -589,7 +529,7 @@ def summarize(run: Run) -> dict[str, Any]:
 
 def write_summary(run: Run, path: str | os.PathLike[str] | None = None) -> Path:
     """Write :func:`summarize` atomically to ``path`` (default ``RUN_DIR/summary.json``)."""
-    return write_json_atomic(path or run.run_dir / SUMMARY_FILE, summarize(run))
+    return atomic_write_json(path or run.run_dir / SUMMARY_FILE, summarize(run))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1112,8 +1052,8 @@ def analyze(
         "notes": list(run.notes),
     }
     if write:
-        write_json_atomic(run.run_dir / ANALYSIS_FILE, data)
-    return _jsonable(data)
+        atomic_write_json(run.run_dir / ANALYSIS_FILE, data)
+    return to_jsonable(data)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -1230,7 +1170,7 @@ def write_synthetic_run(
                     }))
                 path = run_dir / EPISODES_DIR / UnitKey(task, condition, method).filename
                 path.write_text("\n".join(lines) + "\n", encoding="utf-8")
-    write_json_atomic(run_dir / "run.json", {
+    atomic_write_json(run_dir / "run.json", {
         "format_version": FORMAT_VERSION,
         "preset": "synthetic",
         "config": {"synthetic": True, "seed": seed, "chunk_size": chunk_size, "max_steps": max_steps,

@@ -70,6 +70,8 @@ from dvac.bench.envs import (
 )
 from dvac.bench.phases import smooth_phase_labels
 
+from .checks import require_float, require_int
+
 DATASET_FORMAT = "dvac-demonstrations/1"
 DATA_FILE = "data.parquet"
 META_FILE = "meta.json"
@@ -284,9 +286,9 @@ def expert_statistics(
     at the first success. ``action_noise_std`` adds DART-style noise to the executed actions.
     """
     task = resolve_task(task)
-    _require_int("num_episodes", num_episodes, low=1)
-    _require_int("seed", seed, low=0)
-    _require_float("action_noise_std", action_noise_std, low=0.0)
+    require_int("num_episodes", num_episodes, low=1)
+    require_int("seed", seed, low=0)
+    require_float("action_noise_std", action_noise_std, low=0.0)
     config = _env_config_for(task, env_config)
     env = make_env(config, seed=int(seed))
     expert = expert_policy(task)
@@ -358,13 +360,13 @@ def collect(
         RuntimeError: fewer than ``num_episodes`` successes within ``max_attempts`` attempts.
     """
     task = resolve_task(task)
-    _require_int("num_episodes", num_episodes, low=1)
-    _require_int("seed", seed, low=0)
-    _require_float("action_noise_std", action_noise_std, low=0.0)
-    _require_int("steps_after_success", steps_after_success, low=0)
+    require_int("num_episodes", num_episodes, low=1)
+    require_int("seed", seed, low=0)
+    require_float("action_noise_std", action_noise_std, low=0.0)
+    require_int("steps_after_success", steps_after_success, low=0)
     if max_attempts is None:
         max_attempts = 3 * int(num_episodes) + 10
-    _require_int("max_attempts", max_attempts, low=int(num_episodes))
+    require_int("max_attempts", max_attempts, low=int(num_episodes))
     if int(seed) + int(max_attempts) > EVAL_SEED_BASE:
         raise ValueError(
             f"seed={seed} with max_attempts={max_attempts} would use layout seeds >= "
@@ -713,19 +715,3 @@ def _env_config_for(task: str, env_config: EnvConfig | None) -> EnvConfig:
     if env_config.task != task:
         raise ValueError(f"env_config.task={env_config.task!r} does not match task={task!r}")
     return env_config
-
-
-def _require_int(name: str, value, *, low: int | None = None) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an int, got {value!r}")
-    if low is not None and value < low:
-        raise ValueError(f"{name} must be >= {low}, got {value}")
-
-
-def _require_float(name: str, value, *, low: float | None = None) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if not math.isfinite(float(value)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if low is not None and value < low:
-        raise ValueError(f"{name} must be >= {low}, got {value}")

@@ -78,6 +78,8 @@ from dvac.bench.phases import (
     smooth_phase_labels,
 )
 
+from .checks import require_float, require_int
+
 TASKS: tuple[str, ...] = (
     "assembly-v3",
     "basketball-v3",
@@ -221,8 +223,8 @@ class EnvConfig:
         object.__setattr__(self, "task", resolve_task(self.task))
         if self.condition not in CONDITIONS:
             raise ValueError(f"condition must be one of {CONDITIONS}, got {self.condition!r}")
-        _require_int("max_episode_steps", self.max_episode_steps, low=1, high=MAX_PATH_LENGTH)
-        _require_float("perturbation_magnitude", self.perturbation_magnitude, low=0.0, high=0.2)
+        require_int("max_episode_steps", self.max_episode_steps, low=1, high=MAX_PATH_LENGTH)
+        require_float("perturbation_magnitude", self.perturbation_magnitude, low=0.0, high=0.2)
         if not self.perturbation_magnitude > 0:
             raise ValueError(
                 f"perturbation_magnitude must be > 0, got {self.perturbation_magnitude!r}"
@@ -233,8 +235,8 @@ class EnvConfig:
                 f"perturbation_step_range must be (first, last), got {self.perturbation_step_range!r}"
             )
         first, last = window
-        _require_int("perturbation_step_range[0]", first, low=0)
-        _require_int("perturbation_step_range[1]", last, low=0)
+        require_int("perturbation_step_range[0]", first, low=0)
+        require_int("perturbation_step_range[1]", last, low=0)
         # The window must fit in the episode only where it is used (a clean run may be short).
         if first > last or (self.condition == "perturbed" and last >= self.max_episode_steps):
             raise ValueError(
@@ -242,8 +244,8 @@ class EnvConfig:
                 f"({self.max_episode_steps}), got {self.perturbation_step_range!r}"
             )
         object.__setattr__(self, "perturbation_step_range", (int(first), int(last)))
-        _require_float("actuation_noise_std", self.actuation_noise_std, low=0.0)
-        _require_float("obs_noise_std", self.obs_noise_std, low=0.0)
+        require_float("actuation_noise_std", self.actuation_noise_std, low=0.0)
+        require_float("obs_noise_std", self.obs_noise_std, low=0.0)
         if not isinstance(self.terminate_on_success, bool):
             raise ValueError(
                 f"terminate_on_success must be a bool, got {self.terminate_on_success!r}"
@@ -394,7 +396,7 @@ class MetaWorldEnv(gymnasium.Env):
     def __init__(self, config: EnvConfig, seed: int) -> None:
         if not isinstance(config, EnvConfig):
             raise ValueError(f"config must be an EnvConfig, got {type(config).__name__}")
-        _require_int("seed", seed, low=0)
+        require_int("seed", seed, low=0)
         self.config = config
         self._initial_seed: int | None = int(seed)
         self._mw = _make_metaworld_env(config.task)
@@ -433,7 +435,7 @@ class MetaWorldEnv(gymnasium.Env):
         self._initial_seed = None
         super().reset(seed=seed)
         if seed is not None:
-            _require_int("seed", seed, low=0)
+            require_int("seed", seed, low=0)
             seed = int(seed)
             # MetaWorld ignores reset(seed=...): its layout RNG is seeded only by env.seed().
             self._mw.seed(seed)
@@ -697,7 +699,7 @@ class EnvBatch:
     """
 
     def __init__(self, config: EnvConfig, num_envs: int) -> None:
-        _require_int("num_envs", num_envs, low=1)
+        require_int("num_envs", num_envs, low=1)
         self.config = config
         self.envs = [make_env(config, seed=0) for _ in range(int(num_envs))]
         self._active = np.zeros(len(self.envs), dtype=bool)
@@ -827,25 +829,3 @@ def _to_builtin(value):
     if isinstance(value, np.generic):
         return value.item()
     return value
-
-
-def _require_int(name: str, value, *, low: int | None = None, high: int | None = None) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an int, got {value!r}")
-    if low is not None and value < low:
-        raise ValueError(f"{name} must be >= {low}, got {value}")
-    if high is not None and value > high:
-        raise ValueError(f"{name} must be <= {high}, got {value}")
-
-
-def _require_float(
-    name: str, value, *, low: float | None = None, high: float | None = None
-) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if not math.isfinite(float(value)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
-    if low is not None and value < low:
-        raise ValueError(f"{name} must be >= {low}, got {value}")
-    if high is not None and value > high:
-        raise ValueError(f"{name} must be <= {high}, got {value}")

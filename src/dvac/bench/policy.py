@@ -37,8 +37,7 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -49,6 +48,8 @@ import torch.nn.functional as F
 from torch import nn
 
 import dvac
+from dvac.bench.checks import require_float, require_int
+from dvac.bench.records import atomic_write
 
 __all__ = [
     "CHECKPOINT_CONFIG_FILE",
@@ -83,21 +84,6 @@ _DEGENERATE_SCALE = 1e-6
 # ----------------------------------------------------------------------------------------------
 # Validation helpers
 # ----------------------------------------------------------------------------------------------
-
-
-def _require_int(name: str, value: Any, *, minimum: int) -> None:
-    # bool is an int subclass; `chunk_size=True` is a bug, not a 1.
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise ValueError(f"{name} must be an int, got {value!r}")
-    if value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value!r}")
-
-
-def _require_positive_float(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if not (math.isfinite(value) and value > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -154,24 +140,24 @@ class PolicyConfig:
     """Smallest training flow time; keeps t away from the pure-data end t = 0 (pi0: 0.001)."""
 
     def __post_init__(self) -> None:
-        _require_int("obs_dim", self.obs_dim, minimum=1)
-        _require_int("action_dim", self.action_dim, minimum=1)
-        _require_int("chunk_size", self.chunk_size, minimum=1)
-        _require_int("num_tasks", self.num_tasks, minimum=1)
+        require_int("obs_dim", self.obs_dim, low=1)
+        require_int("action_dim", self.action_dim, low=1)
+        require_int("chunk_size", self.chunk_size, low=1)
+        require_int("num_tasks", self.num_tasks, low=1)
         if not isinstance(self.use_prev_obs, bool):
             raise ValueError(f"use_prev_obs must be a bool, got {self.use_prev_obs!r}")
-        _require_int("width", self.width, minimum=1)
-        _require_int("depth", self.depth, minimum=1)
-        _require_int("num_heads", self.num_heads, minimum=1)
+        require_int("width", self.width, low=1)
+        require_int("depth", self.depth, low=1)
+        require_int("num_heads", self.num_heads, low=1)
         if self.width % self.num_heads != 0:
             raise ValueError(
                 f"width must be divisible by num_heads, got width={self.width!r}, "
                 f"num_heads={self.num_heads!r}"
             )
-        _require_positive_float("mlp_ratio", self.mlp_ratio)
-        _require_int("num_steps", self.num_steps, minimum=1)
-        _require_positive_float("time_beta_alpha", self.time_beta_alpha)
-        _require_positive_float("time_beta_beta", self.time_beta_beta)
+        require_float("mlp_ratio", self.mlp_ratio, positive=True)
+        require_int("num_steps", self.num_steps, low=1)
+        require_float("time_beta_alpha", self.time_beta_alpha, positive=True)
+        require_float("time_beta_beta", self.time_beta_beta, positive=True)
         if isinstance(self.time_min, bool) or not (
             isinstance(self.time_min, (int, float)) and 0.0 <= self.time_min < 1.0
         ):
@@ -277,7 +263,7 @@ def compute_normalization_stats(
         raise ValueError(
             f"actions must have shape (N={observations.shape[0]}, A), got {actions.shape}"
         )
-    _require_positive_float("min_obs_std", min_obs_std)
+    require_float("min_obs_std", min_obs_std, positive=True)
     return NormalizationStats(
         obs_mean=observations.mean(axis=0),
         obs_std=np.maximum(observations.std(axis=0), min_obs_std),
@@ -375,9 +361,9 @@ def sample_flow_time(
     Returns:
         (batch_size,) float32 in [time_min, 1].
     """
-    _require_int("batch_size", batch_size, minimum=1)
-    _require_positive_float("alpha", alpha)
-    _require_positive_float("beta", beta)
+    require_int("batch_size", batch_size, low=1)
+    require_float("alpha", alpha, positive=True)
+    require_float("beta", beta, positive=True)
     s = rng.beta(alpha, beta, size=batch_size)
     return (time_min + (1.0 - time_min) * s).astype(np.float32)
 
@@ -688,14 +674,14 @@ class FlowChunkPolicy:
         if not isinstance(model, FlowPolicy):
             raise ValueError(f"model must be a FlowPolicy, got {type(model).__name__}")
         num_steps = model.config.num_steps if num_steps is None else num_steps
-        _require_int("num_steps", num_steps, minimum=1)
+        require_int("num_steps", num_steps, low=1)
         # A variance needs at least two estimates (dvac.sample enforces the same range).
-        _require_int("tail", tail, minimum=2)
+        require_int("tail", tail, low=2)
         if tail > num_steps:
             raise ValueError(f"tail must be <= num_steps={num_steps}, got {tail!r}")
-        _require_int("seed", seed, minimum=0)
+        require_int("seed", seed, low=0)
         if task_index is not None:
-            _require_int("task_index", task_index, minimum=0)
+            require_int("task_index", task_index, low=0)
             if task_index >= model.config.num_tasks:
                 raise ValueError(
                     f"task_index must be < num_tasks={model.config.num_tasks}, got {task_index!r}"
@@ -720,7 +706,7 @@ class FlowChunkPolicy:
 
     def reseed(self, seed: int) -> None:
         """Restart the noise stream (e.g. at the start of each evaluation episode)."""
-        _require_int("seed", seed, minimum=0)
+        require_int("seed", seed, low=0)
         self._generator.manual_seed(int(seed))
 
     def predict_chunk(
@@ -821,19 +807,6 @@ class CheckpointError(ValueError):
     """A checkpoint exists but cannot be read (corrupt, truncated, or from another model)."""
 
 
-def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
-    """Call ``write(temp_path)`` on a temporary file beside ``path``, then rename it into place."""
-    handle, temp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(handle)
-    temp_path = Path(temp_name)
-    try:
-        write(temp_path)
-        os.replace(temp_path, path)
-    finally:
-        if temp_path.exists():
-            temp_path.unlink()
-
-
 def save_checkpoint(
     model: FlowPolicy,
     config: PolicyConfig,
@@ -871,12 +844,12 @@ def save_checkpoint(
     tensors = {
         name: tensor.detach().cpu().contiguous() for name, tensor in model.state_dict().items()
     }
-    _write_atomically(
+    atomic_write(
         directory / CHECKPOINT_WEIGHTS_FILE,
         lambda temp: save_file(tensors, str(temp), metadata={"format": _CHECKPOINT_FORMAT}),
     )
     document = {"format": _CHECKPOINT_FORMAT, "policy_config": config.to_dict(), "tasks": tasks}
-    _write_atomically(
+    atomic_write(
         directory / CHECKPOINT_CONFIG_FILE,
         lambda temp: temp.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n"),
     )

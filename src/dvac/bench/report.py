@@ -16,7 +16,6 @@ import html
 import math
 import os
 import re
-import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from . import analysis as A
+from .records import atomic_write, atomic_write_json, atomic_write_text
 
 __all__ = ["FIGURE_SIZE_IN", "FIGURE_DPI", "SIGNIFICANCE_LEVEL", "ReportPaths", "build_report", "headlines",
            "method_label"]
@@ -170,14 +170,7 @@ def _save(fig: Any, path: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     FigureCanvasAgg(fig)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=FIGURE_DPI, format="png")
-        A.publish_atomic(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=FIGURE_DPI, format="png"))
     return path
 
 
@@ -512,7 +505,7 @@ def build_report(run_dir: str | os.PathLike[str], *, latency_s: float = A.DEFAUL
         raise ValueError(f"nothing to report: the run at {str(run.run_dir)!r} has no finished episodes "
                          f"({planned} planned); run the evaluation first")
     summary = A.summarize(run)
-    summary_path = A.write_json_atomic(run.run_dir / A.SUMMARY_FILE, summary)
+    summary_path = atomic_write_json(run.run_dir / A.SUMMARY_FILE, summary)
     analysis = A.analyze(run, latency_s=latency_s)
     analysis_path = run.run_dir / A.ANALYSIS_FILE
     figures_dir = run.run_dir / "figures"
@@ -545,8 +538,8 @@ def build_report(run_dir: str | os.PathLike[str], *, latency_s: float = A.DEFAUL
                     "Future-aligned r between V(k) of the chunk planned at t and the phase (or a phase change) at t+k."))
 
     blocks = _document(run, summary, analysis, figures, latency_s)
-    md_path = A.write_text_atomic(run.run_dir / "report.md", _render_markdown(blocks, run.run_dir))
-    html_path = A.write_text_atomic(run.run_dir / "report.html", _render_html(blocks, f"dvac report: {run.run_dir.name}"))
+    md_path = atomic_write_text(run.run_dir / "report.md", _render_markdown(blocks, run.run_dir))
+    html_path = atomic_write_text(run.run_dir / "report.html", _render_html(blocks, f"dvac report: {run.run_dir.name}"))
     return ReportPaths(summary_path, analysis_path, md_path, html_path, tuple(p for p, _ in figures))
 
 

@@ -34,12 +34,10 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from dvac.bench.checks import require_float, require_int
 from dvac.bench.policy import (
     FlowPolicy,
     PolicyConfig,
-    _require_int,
-    _require_positive_float,
-    _write_atomically,
     compute_normalization_stats,
     flow_interpolant,
     flow_matching_loss,
@@ -49,6 +47,7 @@ from dvac.bench.policy import (
     sample_flow_time,
     save_checkpoint,
 )
+from dvac.bench.records import atomic_write
 
 if TYPE_CHECKING:  # only for the annotation; any object with the same fields works
     from dvac.bench.data import Dataset
@@ -121,29 +120,29 @@ class TrainConfig:
     """Steps per entry of the loss curve (and per progress-bar update)."""
 
     def __post_init__(self) -> None:
-        _require_int("steps", self.steps, minimum=1)
-        _require_int("batch_size", self.batch_size, minimum=1)
-        _require_positive_float("learning_rate", self.learning_rate)
-        _require_nonnegative_float("weight_decay", self.weight_decay)
+        require_int("steps", self.steps, low=1)
+        require_int("batch_size", self.batch_size, low=1)
+        require_float("learning_rate", self.learning_rate, positive=True)
+        require_float("weight_decay", self.weight_decay, low=0.0)
         for name in ("adam_beta1", "adam_beta2", "ema_decay"):
             value = getattr(self, name)
-            _require_nonnegative_float(name, value)
+            require_float(name, value, low=0.0)
             if not value < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {value!r}")
-        _require_int("warmup_steps", self.warmup_steps, minimum=0)
+        require_int("warmup_steps", self.warmup_steps, low=0)
         if self.warmup_steps > self.steps:
             raise ValueError(
                 f"warmup_steps must be <= steps={self.steps}, got {self.warmup_steps!r}"
             )
-        _require_nonnegative_float("final_lr_fraction", self.final_lr_fraction)
+        require_float("final_lr_fraction", self.final_lr_fraction, low=0.0)
         if self.final_lr_fraction > 1.0:
             raise ValueError(f"final_lr_fraction must be in [0, 1], got {self.final_lr_fraction!r}")
         if self.grad_clip_norm is not None:
-            _require_positive_float("grad_clip_norm", self.grad_clip_norm)
-        _require_int("seed", self.seed, minimum=0)
+            require_float("grad_clip_norm", self.grad_clip_norm, positive=True)
+        require_int("seed", self.seed, low=0)
         if self.num_threads is not None:
-            _require_int("num_threads", self.num_threads, minimum=1)
-        _require_int("log_every", self.log_every, minimum=1)
+            require_int("num_threads", self.num_threads, low=1)
+        require_int("log_every", self.log_every, low=1)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-JSON form."""
@@ -164,13 +163,6 @@ class TrainConfig:
         if name not in TRAIN_PRESETS:
             raise ValueError(f"name must be one of {sorted(TRAIN_PRESETS)}, got {name!r}")
         return replace(TRAIN_PRESETS[name], **overrides)
-
-
-def _require_nonnegative_float(name: str, value: Any) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
-    if not (math.isfinite(value) and value >= 0):
-        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
 
 
 TRAIN_PRESETS: dict[str, TrainConfig] = {
@@ -235,7 +227,7 @@ def learning_rate_at(step: int, config: TrainConfig) -> float:
     p = (step - warmup) / (steps - warmup) in [0, 1):
     ``lr * (f + (1 - f) * 0.5 * (1 + cos(pi * p)))``, f = final_lr_fraction.
     """
-    _require_int("step", step, minimum=0)
+    require_int("step", step, low=0)
     if step < config.warmup_steps:
         return config.learning_rate * (step + 1) / config.warmup_steps
     decay_steps = max(1, config.steps - config.warmup_steps)
@@ -251,7 +243,7 @@ def ema_decay_at(step: int, ema_decay: float) -> float:
     The warmup keeps the average from being anchored to the random initial weights: the first
     update copies 90% of the new weights, and the nominal decay is reached after ~10/(1-decay) steps.
     """
-    _require_int("step", step, minimum=0)
+    require_int("step", step, low=0)
     return min(ema_decay, (1.0 + step) / (10.0 + step))
 
 
@@ -298,7 +290,7 @@ def chunk_indices(episode_index: np.ndarray, frame_index: np.ndarray, chunk_size
 
     Shapes: episode_index, frame_index (N,) -> (N, H) int64.
     """
-    _require_int("chunk_size", chunk_size, minimum=1)
+    require_int("chunk_size", chunk_size, low=1)
     order, _, last = _episode_order(episode_index, frame_index)
     positions = np.arange(len(order))[:, None] + np.arange(chunk_size)[None, :]
     positions = np.minimum(positions, last[:, None])
@@ -483,7 +475,7 @@ def train(
         "tasks": list(dataset.tasks),
         "result": result.to_dict(),
     }
-    _write_atomically(
+    atomic_write(
         out_dir / TRAIN_RESULT_FILE,
         lambda temp: temp.write_text(json.dumps(document, indent=2) + "\n"),
     )
