@@ -27,8 +27,8 @@ test: lint unit  ## setup, lint, then the whole test suite
 demo: setup  ## the core library on an analytic flow: prints DVAC decisions
 	$(BIN)/python benchmarks/demo_analytic.py
 
-bench: setup  ## the main job: the embedded MetaWorld benchmark (preset $(PRESET))
-	$(BIN)/python benchmarks/demo_analytic.py
+bench: setup  ## the main job: the embedded MetaWorld benchmark (preset $(PRESET), resumable)
+	$(BIN)/dvac bench --preset $(PRESET) --run-dir $(RUN_DIR)
 
 overhead: setup
 	$(BIN)/python benchmarks/overhead.py

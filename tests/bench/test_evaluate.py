@@ -22,10 +22,10 @@ from dvac.bench.records import append_jsonl, read_jsonl, repair_jsonl
     ("name", "spec"),
     [
         ("fixed-8", MethodSpec(kind="fixed", n=8)),
-        ("dvac-alpha2", MethodSpec(kind="dvac", alpha=2.0)),
-        ("dvac-alpha1.5", MethodSpec(kind="dvac", alpha=1.5)),
-        ("dvac-tau0.01", MethodSpec(kind="dvac", tau=0.01)),
-        ("dvac-alpha2-L3-m10-nmax8", MethodSpec(kind="dvac", alpha=2.0, tail=3, window=10, n_max=8)),
+        ("dvac-alpha2", MethodSpec.dvac(alpha=2.0)),
+        ("dvac-alpha1.5", MethodSpec.dvac(alpha=1.5)),
+        ("dvac-tau0.01", MethodSpec.dvac(tau=0.01)),
+        ("dvac-alpha2-L3-m10-nmax8", MethodSpec.dvac(alpha=2.0, tail=3, window=10, n_max=8)),
     ],
 )
 def test_method_names_round_trip(name, spec):

@@ -35,11 +35,13 @@ import json
 import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
+
+from dvac.rule import DVACConfig
 
 from .records import atomic_write_json, to_jsonable
 from .stats import (
@@ -538,29 +540,20 @@ def write_summary(run: Run, path: str | os.PathLike[str] | None = None) -> Path:
 
 
 @dataclass(frozen=True)
-class ReplaySettings:
-    """One DVAC setting to replay. Exactly one of ``alpha`` (adaptive) and ``tau`` (fixed) is used."""
+class ReplaySettings(DVACConfig):
+    """One DVAC setting to replay: the core's :class:`dvac.DVACConfig` (same fields, same validation), with
+    exactly one of ``alpha`` (adaptive) and ``tau`` (fixed) set, so that tables name only what is used.
 
-    alpha: float | None = 2.0
-    """Adaptive tolerance: tau = mu + alpha * sigma of the rolling window. None when ``tau`` is given."""
-    tau: float | None = None
-    """Fixed absolute threshold (> 0); None selects the adaptive threshold."""
-    tail: int = 5
-    """L. Only matters where clean estimates were stored; the traces store V(k), so it is inert here."""
-    window: int = 5
-    """m, the rolling window in chunks (adaptive mode only)."""
-    n_min: int = 1
-    """Minimum executed length."""
-    n_max: int | None = None
-    """Maximum executed length; None means each episode's chunk size H."""
+    ``tail`` only matters where clean estimates were stored; the traces store V(k), so it is inert here.
+    ``n_max=None`` means each episode's chunk size H.
+    """
 
     def __post_init__(self) -> None:
         if self.alpha is not None and self.tau is not None:
             raise ValueError(f"give alpha or tau, not both: alpha={self.alpha!r}, tau={self.tau!r}")
         if self.alpha is None and self.tau is None:
             raise ValueError("one of alpha (adaptive) or tau (fixed) must be set, got alpha=None, tau=None")
-        # The core's own validation, so replay and online rule agree on what is legal.
-        _dvac_class()(**self.rule_kwargs())
+        super().__post_init__()  # the core's own validation: replay and online rule accept the same
 
     @classmethod
     def from_mapping(cls, settings: Mapping[str, Any] | ReplaySettings) -> ReplaySettings:
@@ -582,27 +575,13 @@ class ReplaySettings:
         return cls(alpha=alpha, tau=tau, **values)
 
     @property
-    def adaptive(self) -> bool:
-        return self.tau is None
-
-    @property
     def label(self) -> str:
         """Short name for tables and plots, e.g. ``"alpha=2"`` or ``"tau=0.01"``."""
         return f"alpha={self.alpha:g}" if self.adaptive else f"tau={self.tau:g}"
 
     def rule_kwargs(self) -> dict[str, Any]:
-        """Keyword arguments for :class:`dvac.DVAC` (its ``alpha`` is ignored in fixed mode)."""
-        return {
-            "alpha": 2.0 if self.alpha is None else self.alpha,
-            "tau": self.tau,
-            "tail": self.tail,
-            "window": self.window,
-            "n_min": self.n_min,
-            "n_max": self.n_max,
-        }
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        """Keyword arguments for :class:`dvac.DVAC`."""
+        return self.to_dict()
 
 
 @dataclass(frozen=True, eq=False)

@@ -59,100 +59,64 @@ class MethodSpec:
     """"fixed" (execute n actions per chunk) or "dvac"."""
     n: int | None = None
     """Fixed horizon: actions executed per chunk."""
-    alpha: float | None = None
-    """DVAC adaptive: tau = mu + alpha * sigma of the rolling window."""
-    tau: float | None = None
-    """DVAC fixed threshold."""
-    tail: int = 5
-    """DVAC: L, final estimates whose variance is used."""
-    window: int = 5
-    """DVAC: m, previous chunks in the rolling window."""
-    n_min: int = 1
-    """DVAC: minimum executed actions."""
-    n_max: int | None = None
-    """DVAC: maximum executed actions (None: the chunk size H)."""
+    rule: dvac.DVACConfig | None = None
+    """DVAC: the rule's configuration (alpha or tau, tail L, window m, N_min, N_max)."""
 
     def __post_init__(self) -> None:
         if self.kind == "fixed":
             if not isinstance(self.n, int) or self.n < 1:
                 raise ValueError(f"a fixed method needs n >= 1, got n={self.n!r}")
         elif self.kind == "dvac":
-            if (self.alpha is None) == (self.tau is None):
-                raise ValueError(
-                    f"a dvac method needs exactly one of alpha, tau; got alpha={self.alpha!r}, tau={self.tau!r}"
-                )
-            dvac.DVACConfig(**self.rule_kwargs())  # validates the rule's parameters
+            if not isinstance(self.rule, dvac.DVACConfig):
+                raise ValueError(f"a dvac method needs rule=dvac.DVACConfig(...), got rule={self.rule!r}")
         else:
             raise ValueError(f"method kind must be 'fixed' or 'dvac', got kind={self.kind!r}")
+
+    @classmethod
+    def dvac(cls, **rule: Any) -> MethodSpec:
+        """A DVAC method from :class:`dvac.DVACConfig` fields, e.g. ``MethodSpec.dvac(alpha=2.0)``."""
+        return cls(kind="dvac", rule=dvac.DVACConfig(**rule))
 
     @property
     def name(self) -> str:
         if self.kind == "fixed":
             return f"fixed-{self.n}"
-        base = (
-            f"dvac-alpha{_fmt_number(self.alpha)}"
-            if self.alpha is not None
-            else f"dvac-tau{_fmt_number(self.tau)}"
-        )
+        rule, default = self.rule, dvac.DVACConfig()
+        base = f"dvac-alpha{_fmt_number(rule.alpha)}" if rule.adaptive else f"dvac-tau{_fmt_number(rule.tau)}"
         extras = [
-            f"{k}{v}"
-            for k, v, default in [
-                ("L", self.tail, 5),
-                ("m", self.window, 5),
-                ("nmin", self.n_min, 1),
-                ("nmax", self.n_max, None),
-            ]
-            if v != default
+            f"{key}{getattr(rule, attr)}"
+            for key, attr in _NAME_SUFFIXES
+            if getattr(rule, attr) != getattr(default, attr)
         ]
         return "-".join([base, *extras])
 
-    def rule_kwargs(self) -> dict[str, Any]:
-        return {
-            "alpha": 2.0 if self.alpha is None else float(self.alpha),
-            "tau": None if self.tau is None else float(self.tau),
-            "tail": self.tail,
-            "window": self.window,
-            "n_min": self.n_min,
-            "n_max": self.n_max,
-        }
-
     def strategy(self, chunk_size: int) -> dict[str, Any]:
-        """The JSON form recorded with every episode."""
+        """The JSON form recorded with every episode (alpha is null under a fixed tau; N_max resolved)."""
         if self.kind == "fixed":
             return {"kind": "fixed", "n": self.n}
-        kw = self.rule_kwargs()
-        return {
-            "kind": "dvac",
-            "alpha": None if self.tau is not None else kw["alpha"],
-            "tau": kw["tau"],
-            "tail": kw["tail"],
-            "window": kw["window"],
-            "n_min": kw["n_min"],
-            "n_max": chunk_size if kw["n_max"] is None else kw["n_max"],
-        }
+        rule = self.rule.to_dict()
+        if not self.rule.adaptive:
+            rule["alpha"] = None
+        rule["n_max"] = chunk_size if rule["n_max"] is None else rule["n_max"]
+        return {"kind": "dvac", **rule}
 
     def check_chunk_size(self, chunk_size: int) -> None:
         """Raise when the method cannot run with chunks of ``chunk_size`` actions."""
         if self.kind == "fixed" and self.n > chunk_size:
+            raise ValueError(f"method {self.name!r} executes n={self.n} > the policy's chunk size H={chunk_size}")
+        if self.kind == "dvac" and self.rule.n_max is not None and self.rule.n_max > chunk_size:
             raise ValueError(
-                f"method {self.name!r} executes n={self.n} > the policy's chunk size H={chunk_size}"
-            )
-        if self.kind == "dvac" and self.n_max is not None and self.n_max > chunk_size:
-            raise ValueError(
-                f"method {self.name!r} has N_max={self.n_max} > the policy's chunk size H={chunk_size}"
+                f"method {self.name!r} has N_max={self.rule.n_max} > the policy's chunk size H={chunk_size}"
             )
 
-    def build_executor(
-        self, policy: dvac.ChunkPolicy, num_envs: int, *, record: bool = True
-    ) -> dvac.ChunkExecutor:
+    def build_executor(self, policy: dvac.ChunkPolicy, num_envs: int, *, record: bool = True) -> dvac.ChunkExecutor:
         if self.kind == "fixed":
             return dvac.FixedHorizon(policy, self.n, num_envs=num_envs, record=record)
-        return dvac.DVACExecutor(
-            policy,
-            dvac.DVAC(**self.rule_kwargs(), num_envs=num_envs),
-            num_envs=num_envs,
-            record=record,
-        )
+        return dvac.DVACExecutor(policy, self.rule, num_envs=num_envs, record=record)
+
+
+# Name suffix -> DVACConfig field, for the parameters that differ from the paper's defaults.
+_NAME_SUFFIXES = (("L", "tail"), ("m", "window"), ("nmin", "n_min"), ("nmax", "n_max"))
 
 
 def parse_method(name: str) -> MethodSpec:
@@ -163,16 +127,16 @@ def parse_method(name: str) -> MethodSpec:
         )
     name = name.strip()
     options: dict[str, Any] = {}
-    for key, attr in [("L", "tail"), ("m", "window"), ("nmin", "n_min"), ("nmax", "n_max")]:
+    for key, attr in _NAME_SUFFIXES:
         if match := re.search(rf"-{key}(\d+)(?=-|$)", name):
             options[attr] = int(match.group(1))
     head = re.sub(r"-(L|m|nmin|nmax)\d+(?=-|$)", "", name)
     if m := _FIXED.match(head):
         return MethodSpec(kind="fixed", n=int(m.group(1)))
     if m := _ALPHA.match(head):
-        return MethodSpec(kind="dvac", alpha=float(m.group(1)), **options)
+        return MethodSpec.dvac(alpha=float(m.group(1)), **options)
     if m := _TAU.match(head):
-        return MethodSpec(kind="dvac", tau=float(m.group(1)), **options)
+        return MethodSpec.dvac(tau=float(m.group(1)), **options)
     raise ValueError(
         f"unknown method {name!r}: expected 'fixed-N' (e.g. fixed-8), 'dvac-alphaA' (e.g. dvac-alpha2) or "
         "'dvac-tauT' (e.g. dvac-tau0.01), optionally with -L<tail> -m<window> -nmin<n> -nmax<n>"
@@ -187,8 +151,8 @@ def default_methods(
     """Method names: fixed horizons, DVAC with fixed tau, DVAC adaptive (the issue's defaults)."""
     return (
         [f"fixed-{n}" for n in fixed]
-        + [MethodSpec(kind="dvac", tau=t).name for t in taus]
-        + [MethodSpec(kind="dvac", alpha=a).name for a in alphas]
+        + [MethodSpec.dvac(tau=t).name for t in taus]
+        + [MethodSpec.dvac(alpha=a).name for a in alphas]
     )
 
 
@@ -299,7 +263,7 @@ def run_unit(
     method.check_chunk_size(policy_cfg.chunk_size)
     task_index = _task_index(unit.checkpoint, env_config.task, policy_cfg.num_tasks)
     # Every method records the variance; a DVAC method with its own tail L computes it over that L.
-    tail = method.tail if method.kind == "dvac" else cfg.tail
+    tail = method.rule.tail if method.kind == "dvac" else cfg.tail
     policy = FlowChunkPolicy(model, num_steps=cfg.num_steps, tail=tail)
     horizon, action_dim = policy.chunk_size, policy.action_dim
 

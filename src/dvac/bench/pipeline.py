@@ -123,12 +123,14 @@ PRESETS: dict[str, BenchPreset] = {
         workers=1,
     ),
     # `make bench`: three contact-rich cases where fixed horizons differ in success (see README).
+    # `make bench`: three contact-rich cases where fixed horizons differ in success, chosen by measurement
+    # (see README): precise insertion, pushing to a goal, and grasping with noisy actuation.
     "quick": BenchPreset(
         name="quick",
         cases=(
             ("peg-insert-side-v3", "clean"),
-            ("pick-place-v3", "perturbed"),
-            ("push-v3", "perturbed"),
+            ("push-v3", "clean"),
+            ("pick-place-v3", "actuation_noise"),
         ),
         demos_per_task=40,
         train={"steps": 2500},
