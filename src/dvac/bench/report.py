@@ -174,6 +174,14 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
+def _plain_log_ticks(axis: Any) -> None:
+    """Label a log axis at its major ticks only, as plain numbers: minor labels such as 2x10^1 collide."""
+    from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+    axis.set_major_formatter(ScalarFormatter())
+    axis.set_minor_formatter(NullFormatter())
+
+
 def _grid(n: int) -> tuple[int, int]:
     cols = min(n, 3)
     return math.ceil(n / cols), cols
@@ -337,6 +345,7 @@ def _fig_success_vs_replans(run: A.Run, summary: Mapping[str, Any], path: Path) 
             ax.annotate(r["method"], (r["replans_mean"], r["success_rate"]), fontsize=6,
                         xytext=(3, 3), textcoords="offset points")
         ax.set_xscale("log")
+        _plain_log_ticks(ax.xaxis)
         ax.set_ylim(-0.05, 1.05)
         ax.set_title(task, fontsize=9)
         ax.set_xlabel("replans per episode (policy calls)")
