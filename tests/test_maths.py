@@ -129,3 +129,15 @@ def test_numpy_torch_parity(rng):
         out_t = fn(*(torch.from_numpy(a) for a in args))
         assert isinstance(out_t, torch.Tensor)
         np.testing.assert_allclose(out_t.numpy(), out_np)
+
+
+def test_jax_arrays_stay_jax(rng):
+    jnp = pytest.importorskip("jax.numpy")
+    est = rng.normal(size=(3, 6, 16, 4))
+    v_np = dvac.tail_variance(est, 5)
+    v_jax = dvac.tail_variance(jnp.asarray(est), 5)
+    assert type(v_jax).__module__.startswith("jax")
+    np.testing.assert_allclose(np.asarray(v_jax), v_np, rtol=1e-5)
+    rule_np, rule_jax = dvac.DVAC(), dvac.DVAC()
+    for v in rng.lognormal(size=(4, 3, 16)):
+        assert rule_np.decide(v).tolist() == rule_jax.decide(jnp.asarray(v)).tolist()  # functional window update

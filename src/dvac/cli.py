@@ -80,7 +80,10 @@ class Eval:
     """Where episodes/<task>__<condition>__<method>.jsonl and the summary go."""
     condition: str = "clean"
     """clean, perturbed, actuation_noise or obs_noise."""
-    methods: tuple[str, ...] = ("fixed-1", "fixed-2", "fixed-4", "fixed-8", "fixed-16", "dvac-alpha1", "dvac-alpha2", "dvac-alpha3")
+    methods: tuple[str, ...] = (
+        "fixed-1", "fixed-2", "fixed-4", "fixed-8", "fixed-16",
+        "dvac-tau0.001", "dvac-tau0.01", "dvac-tau0.1", "dvac-alpha1", "dvac-alpha2", "dvac-alpha3",
+    )
     """Strategies: fixed-N, dvac-alphaA, dvac-tauT (optional -L<tail> -m<window> -nmin<n> -nmax<n>)."""
     episodes: int = 50
     """Episodes per method (layout seeds 1,000,000 ...)."""

@@ -146,7 +146,8 @@ def execution_length(variance: Any, tau: Any, *, n_min: int, n_max: int) -> Any:
         n_max: maximum executed actions, n_max <= H.
 
     Returns:
-        N_exec: integer array of shape ``variance.shape[:-1]``, same array kind and device as ``variance``.
+        N_exec: integer array (the framework's default index dtype: int64, int32 in JAX without x64) of
+            shape ``variance.shape[:-1]``, same array kind and device as ``variance``.
     """
     xp = array_namespace(variance)
     horizon = variance.shape[-1]
@@ -161,7 +162,6 @@ def execution_length(variance: Any, tau: Any, *, n_min: int, n_max: int) -> Any:
     high_int = xp.astype(high, xp.int32)
     first = xp.argmax(high_int, axis=-1)  # index of the first True (0 when none)
     any_high = xp.any(high, axis=-1)
-    first = xp.astype(first, xp.int64)
     # Clipping to n_max as well: when n_max < H, a first high index beyond n_max still caps at n_max.
     n = xp.where(any_high, xp.clip(first, min=n_min, max=n_max), xp.full_like(first, n_max))
     return n

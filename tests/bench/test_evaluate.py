@@ -127,3 +127,20 @@ def test_outcomes_do_not_depend_on_batching(tmp_path, tiny_checkpoint):
     assert key(a) == key(b)
     assert all(r["exec_lengths"] == [4] * 5 for r in a)
     np.testing.assert_allclose(json.loads(json.dumps(a[0]["trace"][0]["variance"])), a[0]["trace"][0]["variance"])
+
+
+def test_multi_task_checkpoint_conditions_on_the_task(tmp_path):
+    torch = pytest.importorskip("torch")
+    from dvac.bench.policy import FlowPolicy, PolicyConfig, save_checkpoint
+
+    torch.manual_seed(0)
+    config = PolicyConfig(obs_dim=39, action_dim=4, chunk_size=8, num_tasks=2, width=32, depth=1, num_heads=2,
+                          num_steps=4)
+    ckpt = save_checkpoint(FlowPolicy(config), config, tmp_path / "mt", tasks=["reach-v3", "push-v3"])
+    unit = WorkUnit(run_dir=str(tmp_path / "run"), checkpoint=str(ckpt), task="push-v3", condition="clean",
+                    method="fixed-8", seeds=(1_000_000,), env={"max_episode_steps": 10},
+                    eval={"num_envs": 1, "num_steps": 4, "tail": 3})
+    assert run_unit(unit).episodes_done == 1
+    bad = WorkUnit(**{**unit.to_dict(), "task": "door-open-v3", "seeds": (1_000_000,)})
+    with pytest.raises(ValueError, match="does not list task 'door-open-v3'"):
+        run_unit(bad)

@@ -393,15 +393,12 @@ def _trace_entry(d: dvac.DecisionRecord) -> dict[str, Any]:
 
 
 def _task_index(checkpoint: str, task: str, num_tasks: int) -> int | None:
-    """The task id a multi-task checkpoint was trained with (``tasks`` in its config.json)."""
+    """The task id a multi-task checkpoint was trained with (its stored task names), None if single-task."""
     if num_tasks <= 1:
         return None
-    import json
+    from .policy import checkpoint_tasks
 
-    config = json.loads((Path(checkpoint) / "config.json").read_text())
-    tasks = config.get("tasks") or config.get("metadata", {}).get("tasks")
+    tasks = checkpoint_tasks(checkpoint)
     if not tasks or task not in tasks:
-        raise ValueError(
-            f"checkpoint {checkpoint} is multi-task but does not list task {task!r} (tasks={tasks})"
-        )
+        raise ValueError(f"checkpoint {checkpoint} is multi-task but does not list task {task!r} (tasks={tasks})")
     return list(tasks).index(task)

@@ -141,6 +141,10 @@ PRESETS: dict[str, BenchPreset] = {
             "fixed-4",
             "fixed-8",
             "fixed-16",
+            # Fixed tau over decades around the measured V(k) range (5th-95th percentile 2e-4 .. 3e-2).
+            "dvac-tau0.001",
+            "dvac-tau0.01",
+            "dvac-tau0.1",
             "dvac-alpha1",
             "dvac-alpha2",
             "dvac-alpha3",
