@@ -15,31 +15,18 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from dvac.bench.data import Dataset
 from dvac.bench.policy import FlowChunkPolicy, PolicyConfig, load_checkpoint
 from dvac.bench.train import TrainConfig, train
 
 OBS_DIM, ACTION_DIM = 39, 4
 
 
-@dataclass(frozen=True)
-class SyntheticDataset:
-    """The fields of ``dvac.bench.data.Dataset`` (training only reads these)."""
-
-    observations: np.ndarray
-    actions: np.ndarray
-    episode_index: np.ndarray
-    frame_index: np.ndarray
-    task_index: np.ndarray
-    tasks: tuple[str, ...] = ("synthetic-reach",)
-    metadata: dict = field(default_factory=dict)
-
-
-def synthetic_dataset(num_episodes: int, length: int, seed: int = 0) -> SyntheticDataset:
+def synthetic_dataset(num_episodes: int, length: int, seed: int = 0) -> Dataset:
     """Reach-like episodes laid out like MetaWorld's 39-D state.
 
     A point "hand" moves toward a per-episode goal with a saturating proportional controller
@@ -64,12 +51,13 @@ def synthetic_dataset(num_episodes: int, length: int, seed: int = 0) -> Syntheti
             previous = current
             hand = hand + 0.01 * action[:3] + rng.normal(0.0, 1e-3, 3)
     n = num_episodes * length
-    return SyntheticDataset(
+    return Dataset(
         observations=observations.reshape(n, OBS_DIM),
         actions=actions.reshape(n, ACTION_DIM),
         episode_index=np.repeat(np.arange(num_episodes), length).astype(np.int64),
         frame_index=np.tile(np.arange(length), num_episodes).astype(np.int64),
         task_index=np.zeros(n, np.int64),
+        tasks=("synthetic-reach",),
     )
 
 

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,6 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 pytest.importorskip("safetensors")
 
+from dvac.bench.data import Dataset  # noqa: E402
 from dvac.bench.policy import (  # noqa: E402
     CHECKPOINT_WEIGHTS_FILE,
     FlowChunkPolicy,
@@ -30,20 +31,7 @@ from dvac.bench.train import (  # noqa: E402
 )
 
 
-@dataclass(frozen=True)
-class ToyDataset:
-    """Duck-typed stand-in with the fields of ``dvac.bench.data.Dataset``."""
-
-    observations: np.ndarray
-    actions: np.ndarray
-    episode_index: np.ndarray
-    frame_index: np.ndarray
-    task_index: np.ndarray
-    tasks: tuple[str, ...] = ("toy",)
-    metadata: dict = field(default_factory=dict)
-
-
-def toy_dataset(num_episodes: int = 16, length: int = 40, seed: int = 0) -> ToyDataset:
+def toy_dataset(num_episodes: int = 16, length: int = 40, seed: int = 0) -> Dataset:
     """Episodes whose whole action chunk is a smooth function of the observation.
 
     Each episode has a heading theta; the observation is (cos theta, sin theta, phase) with
@@ -60,12 +48,13 @@ def toy_dataset(num_episodes: int = 16, length: int = 40, seed: int = 0) -> ToyD
         angle = theta + np.pi * phase
         actions.append(np.stack([0.8 * np.cos(angle), 0.8 * np.sin(angle), phase - 0.5], axis=1))
     n = num_episodes * length
-    return ToyDataset(
+    return Dataset(
         observations=np.concatenate(observations).astype(np.float32),
         actions=np.concatenate(actions).astype(np.float32),
         episode_index=np.repeat(np.arange(num_episodes), length).astype(np.int64),
         frame_index=np.tile(np.arange(length), num_episodes).astype(np.int64),
         task_index=np.zeros(n, dtype=np.int64),
+        tasks=("toy",),
     )
 
 
@@ -266,7 +255,7 @@ def test_training_is_deterministic_given_the_seed(tmp_path):
 
 def test_multi_task_and_previous_observation_options_train(tmp_path):
     base = toy_dataset(num_episodes=6, length=10)
-    dataset = ToyDataset(
+    dataset = Dataset(
         observations=base.observations,
         actions=base.actions,
         episode_index=base.episode_index,
@@ -283,7 +272,8 @@ def test_multi_task_and_previous_observation_options_train(tmp_path):
         dataset.observations[:2], prev_obs=dataset.observations[:2]
     )
     assert output.actions.shape == (2, 8, 3)
-    out_of_range = replace(dataset, task_index=dataset.task_index + 1)  # task ids 1 and 2
+    # Task ids 1 and 2 of a valid 3-task dataset: id 2 does not exist in a num_tasks=2 policy.
+    out_of_range = replace(dataset, task_index=dataset.task_index + 1, tasks=("even", "odd", "third"))
     with pytest.raises(ValueError, match="num_tasks"):
         train(out_of_range, policy_config, quick_train_config(steps=2),
               tmp_path / "bad", progress=False)

@@ -357,7 +357,9 @@ class _EpisodeProgress:
         if self.enabled:
             from tqdm.auto import tqdm
 
-            self._bar = tqdm(total=self.total, desc="episodes", unit="ep", dynamic_ncols=True)
+            # Episodes recorded by an earlier, interrupted run count from the start, not as this run's rate.
+            done, _ = self.counts()
+            self._bar = tqdm(total=self.total, initial=done, desc="episodes", unit="ep", dynamic_ncols=True)
             self._thread = threading.Thread(target=self._poll, daemon=True)
             self._thread.start()
         return self
