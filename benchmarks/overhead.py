@@ -76,8 +76,8 @@ def main() -> None:
     print(f"plain Euler   median {med_plain * 1e3:8.3f} ms")
     print(f"dvac.sample   median {med_cap * 1e3:8.3f} ms")
     print(f"time ratio (dvac.sample / plain): {med_cap / med_plain:.3f}   (target <= 1.02)")
-    print(f"extra memory held: {held} bytes = L*B*H*D estimates + B*H variance "
-          f"(all M estimates would be {full} bytes; ratio {held / full:.2f})")
+    print(f"extra memory held: {held} bytes after return = L*B*H*D estimates + B*H variance; at most L estimates "
+          f"live during the loop, plus their stacked copy at the end (all M estimates would be {full} bytes)")
 
 
 if __name__ == "__main__":

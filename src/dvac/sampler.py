@@ -8,7 +8,7 @@ integrates t_i = i/M with dt = +1/M and z_i = x_i + (1 - t_i) * v_i.
 With uniform Euler steps the last estimate equals the returned chunk exactly: z_{M-1} = x_{M-1} - (1/M) v_{M-1}
 = x_M. Integrations use this as a check that the time convention was read correctly.
 
-Only the last ``tail`` steps are ever held (their x_i and v_i, O(L*B*H*D) memory, not O(M*B*H*D)).
+Only the last ``tail`` estimates are ever held (L arrays, O(L*B*H*D) memory, not O(M*B*H*D)).
 No extra network evaluations: the estimates reuse the velocities the Euler loop computes anyway.
 """
 
@@ -104,10 +104,7 @@ def sample(
     times = euler_times(num_steps, convention)
     keep = num_steps if tail is None else tail
     first_kept = num_steps - keep
-    # The tail's (x_i, v_i) pairs; their clean estimates are formed in one batched operation after the
-    # loop (fewer, larger array ops than one estimate per step), unless a hook needs each as it comes.
-    kept_x: list[Any] = []
-    kept_v: list[Any] = []
+    kept: list[Any] = []  # the clean estimates of the tail steps only
     x = noise
     dev = device(noise)  # looked up once: per-step lookups cost more than the estimates themselves
     for i, t in enumerate(times):
@@ -115,17 +112,16 @@ def sample(
         v = velocity_fn(x, t_batch)
         if i == 0 and tuple(v.shape) != tuple(x.shape):
             raise ValueError(f"velocity_fn must return shape {tuple(x.shape)}, got {tuple(v.shape)}")
-        if i >= first_kept:  # estimates before the tail are never needed: nothing of them is kept
-            kept_x.append(x)
-            kept_v.append(v)
-        if on_step is not None:
+        if i >= first_kept or on_step is not None:
+            # clean_estimate(x, v, t) inlined: the hot loop skips re-validating what was checked above.
             z = x - t * v if convention == "noise_at_1" else x + (1.0 - t) * v
-            on_step(StepInfo(index=i, t=t, x=x, velocity=v, estimate=z))
+            if i >= first_kept:  # estimates before the tail are never needed: not even computed
+                kept.append(z)
+            if on_step is not None:
+                on_step(StepInfo(index=i, t=t, x=x, velocity=v, estimate=z))
         x = x + dt * v
+    estimates = xp.stack(kept, axis=1)
+    del kept
     kept_times = xp.asarray(times[first_kept:], dtype=noise.dtype, device=dev)
-    t_kept = kept_times[None, :, None, None]
-    # clean_estimate for all kept steps at once: (B, K, H, D); "noise_at_0" is flipped (1 - t).
-    xs, vs = xp.stack(kept_x, axis=1), xp.stack(kept_v, axis=1)
-    estimates = xs - t_kept * vs if convention == "noise_at_1" else xs + (1 - t_kept) * vs
     variance = tail_variance(estimates, tail, weights=weights) if tail is not None else None
     return SampleResult(actions=x, estimates=estimates, times=kept_times, variance=variance, nfe=num_steps)
