@@ -135,7 +135,7 @@ def test_bad_inputs():
         dvac.FixedHorizon(ScriptedPolicy(), 2, num_envs=3).act(np.zeros((2, 1)))
     with pytest.raises(ValueError, match="policy must have a predict_chunk"):
         dvac.FixedHorizon(object(), 2)
-    with pytest.raises(ValueError, match=r"env_ids must be integers in \[0, 2\)"):
+    with pytest.raises(ValueError, match=r"env_ids must lie in \[0, 2\), got env_ids=\[5\]"):
         dvac.FixedHorizon(ScriptedPolicy(), 2, num_envs=2).reset([5])
     with pytest.raises(ValueError, match="rule was built for num_envs=4"):
         dvac.DVACExecutor(ScriptedPolicy(), dvac.DVAC(num_envs=4), num_envs=2)

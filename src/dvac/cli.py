@@ -163,7 +163,7 @@ def _run(cmd: Any) -> int:
         units, preset = write_eval_manifest(cmd)
         evaluate_units(units, make_runner(cmd.workers))
         write_run_manifest(Path(cmd.run_dir), preset, units, wall_time_s=time.time() - started)
-        _finish(cmd.run_dir, report=False)
+        _finish(cmd.run_dir)
     elif isinstance(cmd, Bench):
         from .bench.pipeline import get_preset, run_bench
 
@@ -184,12 +184,12 @@ def _run(cmd: Any) -> int:
     return 0
 
 
-def _finish(run_dir: Path, *, report: bool) -> None:
+def _finish(run_dir: Path) -> None:
     from .bench.analysis import load_run, summarize, write_summary
 
     run = load_run(run_dir)
     summary = summarize(run)
-    write_summary(run)
+    write_summary(run, summary=summary)
     print(_table(summary))
     print(f"[dvac] summary: {run_dir / 'summary.json'}")
 

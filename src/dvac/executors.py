@@ -29,7 +29,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ._array import array_namespace, device, is_array, to_numpy
+from ._array import array_namespace, check_env_ids, device, is_array, to_numpy
 from .maths import tail_variance
 from .rule import DVAC, DVACConfig
 
@@ -264,14 +264,7 @@ class ChunkExecutor:
             self.exec_lengths[env].append(int(n_exec[j]))
 
     def _rows(self, env_ids: Any) -> np.ndarray:
-        if env_ids is None:
-            return np.arange(self.num_envs)
-        rows = np.asarray(list(env_ids) if not isinstance(env_ids, np.ndarray) else env_ids, dtype=np.int64)
-        if rows.ndim != 1 or (rows.size and (rows.min() < 0 or rows.max() >= self.num_envs)):
-            raise ValueError(f"env_ids must be integers in [0, {self.num_envs}), got env_ids={env_ids!r}")
-        if len(np.unique(rows)) != len(rows):
-            raise ValueError(f"env_ids must not repeat, got env_ids={rows.tolist()}")
-        return rows
+        return check_env_ids(env_ids, self.num_envs)
 
 
 class FixedHorizon(ChunkExecutor):

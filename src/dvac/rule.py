@@ -16,7 +16,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ._array import array_namespace, device, to_numpy
+from ._array import array_namespace, check_env_ids, device, to_numpy
 from .maths import adaptive_threshold, check_finite, execution_length
 
 __all__ = ["DVACConfig", "DVAC", "Decision"]
@@ -221,14 +221,7 @@ class DVAC:
             if batch is not None and batch != total:
                 raise ValueError(f"variance has a batch of {batch} rows but the rule holds num_envs={total}; pass env_ids")
             return np.arange(total)
-        rows = np.asarray(to_numpy(env_ids) if not isinstance(env_ids, list | tuple | range) else list(env_ids))
-        if rows.ndim != 1 or (rows.size and rows.dtype.kind not in "iu"):
-            raise ValueError(f"env_ids must be a 1-D sequence of integers, got env_ids={env_ids!r}")
-        rows = rows.astype(np.int64)
-        if rows.size and (rows.min() < 0 or rows.max() >= total):
-            raise ValueError(f"env_ids must lie in [0, {total}), got env_ids={rows.tolist()}")
-        if len(np.unique(rows)) != len(rows):
-            raise ValueError(f"env_ids must not repeat, got env_ids={rows.tolist()}")
+        rows = check_env_ids(env_ids, total)
         if batch is not None and batch != len(rows):
             raise ValueError(f"variance has {batch} rows but env_ids names {len(rows)}: env_ids={rows.tolist()}")
         return rows

@@ -67,7 +67,7 @@ def test_jsonl_torn_line_is_repaired(tmp_path):
     assert [r["seed"] for r in read_jsonl(path)] == [1, 2, 3]
     assert repair_jsonl(path) == 0
     path.write_text('{"seed": 1}\nnot json\n')
-    with pytest.raises(ValueError, match="line 2 is not valid JSON"):
+    with pytest.raises(ValueError, match=r"e\.jsonl:2: invalid JSON"):
         read_jsonl(path)
 
 

@@ -43,7 +43,7 @@ import numpy as np
 
 from dvac.rule import DVACConfig
 
-from .records import atomic_write_json, to_jsonable
+from .records import atomic_write_json, read_jsonl, to_jsonable
 from .stats import (
     correlation_degeneracy,
     neg_log10,
@@ -312,22 +312,6 @@ def _unique(items: Iterable[Any]) -> list[Any]:
     return list(dict.fromkeys(items))
 
 
-def _read_jsonl(path: Path, notes: list[str]) -> list[dict[str, Any]]:
-    """Parse a JSONL file; a malformed *last* line is an interrupted write and is skipped with a note."""
-    lines = path.read_text(encoding="utf-8").splitlines()
-    numbered = [(i + 1, line) for i, line in enumerate(lines) if line.strip()]
-    records = []
-    for position, (lineno, line) in enumerate(numbered):
-        try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError as exc:
-            if position == len(numbered) - 1:
-                notes.append(f"{path.name}:{lineno}: skipped a truncated last line (interrupted write)")
-                continue
-            raise ValueError(f"{path}:{lineno}: invalid JSON in an episode line: {exc.msg}") from exc
-    return records
-
-
 def load_run(run_dir: str | os.PathLike[str]) -> Run:
     """Load a run directory written by the evaluation loop.
 
@@ -387,7 +371,10 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
             episodes[key] = ()
             continue
         by_seed: dict[int, Episode] = {}
-        for lineno, record in enumerate(_read_jsonl(path, notes), start=1):
+        def note_torn(lineno: int, name: str = path.name) -> None:
+            notes.append(f"{name}:{lineno}: skipped a truncated last line (interrupted write)")
+
+        for lineno, record in enumerate(read_jsonl(path, on_torn=note_torn), start=1):
             episode = Episode.from_record(record, where=f"{path}:{lineno}")
             if episode.key != key:
                 raise ValueError(f"{path}:{lineno}: record is for {tuple(episode.key)}, but the file is for {tuple(key)}")
@@ -529,9 +516,11 @@ def summarize(run: Run) -> dict[str, Any]:
     }
 
 
-def write_summary(run: Run, path: str | os.PathLike[str] | None = None) -> Path:
-    """Write :func:`summarize` atomically to ``path`` (default ``RUN_DIR/summary.json``)."""
-    return atomic_write_json(path or run.run_dir / SUMMARY_FILE, summarize(run))
+def write_summary(run: Run, path: str | os.PathLike[str] | None = None, *,
+                  summary: dict[str, Any] | None = None) -> Path:
+    """Write ``summary`` (default: :func:`summarize` of ``run``) atomically to ``path`` (default
+    ``RUN_DIR/summary.json``)."""
+    return atomic_write_json(path or run.run_dir / SUMMARY_FILE, summarize(run) if summary is None else summary)
 
 
 # --------------------------------------------------------------------------------------------------

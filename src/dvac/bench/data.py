@@ -48,7 +48,6 @@ import hashlib
 import json
 import math
 import os
-import platform
 import shutil
 import time
 import uuid
@@ -71,6 +70,7 @@ from dvac.bench.envs import (
 from dvac.bench.phases import smooth_phase_labels
 
 from .checks import require_float, require_int
+from .records import package_versions
 
 DATASET_FORMAT = "dvac-demonstrations/1"
 DATA_FILE = "data.parquet"
@@ -460,7 +460,7 @@ def collect(
             "action_noise_std": float(action_noise_std),
             "rng": "numpy default_rng(SeedSequence([layout_seed, 0xDA27]))",
         },
-        "versions": _package_versions(),
+        "versions": package_versions(("metaworld", "mujoco", "numpy", "pyarrow", "gymnasium", "dvac")),
         "collection_time_s": round(time.perf_counter() - started, 3),
     }
     _write_dataset_atomically(out_dir, table, meta, overwrite=overwrite)
@@ -693,18 +693,6 @@ def _sha256_file(path: Path) -> str:
         for block in iter(lambda: handle.read(1 << 20), b""):
             digest.update(block)
     return digest.hexdigest()
-
-
-def _package_versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    versions = {"python": platform.python_version()}
-    for name in ("metaworld", "mujoco", "numpy", "pyarrow", "gymnasium", "dvac"):
-        try:
-            versions[name] = version(name)
-        except PackageNotFoundError:
-            versions[name] = "not installed"
-    return versions
 
 
 def _env_config_for(task: str, env_config: EnvConfig | None) -> EnvConfig:

@@ -16,7 +16,6 @@ Run directory::
 from __future__ import annotations
 
 import dataclasses
-import importlib.metadata
 import os
 import platform
 import sys
@@ -28,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from .evaluate import EvalConfig, WorkUnit, default_methods, episodes_path, parse_method, run_unit
-from .records import atomic_write_json, read_jsonl
+from .records import atomic_write_json, package_versions, read_jsonl
 from .runner import Runner, make_runner
 
 __all__ = [
@@ -36,7 +35,7 @@ __all__ = [
     "PRESETS",
     "get_preset",
     "run_bench",
-    "package_versions",
+    "run_versions",
     "RUN_FORMAT_VERSION",
 ]
 
@@ -190,26 +189,11 @@ def get_preset(name: str) -> BenchPreset:
     return PRESETS[name]
 
 
-def package_versions() -> dict[str, str]:
-    names = [
-        "dvac",
-        "numpy",
-        "torch",
-        "metaworld",
-        "mujoco",
-        "gymnasium",
-        "pyarrow",
-        "safetensors",
-        "scipy",
-        "matplotlib",
-    ]
-    out = {"python": sys.version.split()[0], "platform": platform.platform()}
-    for n in names:
-        try:
-            out[n] = importlib.metadata.version(n)
-        except importlib.metadata.PackageNotFoundError:
-            out[n] = "not installed"
-    return out
+def run_versions() -> dict[str, str]:
+    """Versions recorded in run.json: the platform and every package a run's numbers depend on."""
+    names = ("dvac", "numpy", "torch", "metaworld", "mujoco", "gymnasium", "pyarrow", "safetensors", "scipy",
+             "matplotlib")
+    return {**package_versions(names), "platform": platform.platform()}
 
 
 def _check_writable(run_dir: Path) -> None:
@@ -416,16 +400,20 @@ def run_bench(
     )
     evaluate_units(units, runner_factory(n_workers), progress=progress)
     write_run_manifest(run_dir, preset, units, wall_time_s=time.time() - started)
-    from .analysis import load_run, summarize, write_summary
+    if report:  # the report writes summary.json too: load and summarize the run once, there
+        import json
 
-    run = load_run(run_dir)
-    summary = summarize(run)
-    write_summary(run)
-    if report:
         from .report import build_report
 
         paths = build_report(run_dir)
         _log(f"report: {paths.html}")
+        summary = json.loads(paths.summary.read_text())
+    else:
+        from .analysis import load_run, summarize, write_summary
+
+        run = load_run(run_dir)
+        summary = summarize(run)
+        write_summary(run, summary=summary)
     _log(f"summary: {run_dir / 'summary.json'}")
     return summary
 
@@ -445,7 +433,7 @@ def write_run_manifest(
         "format_version": RUN_FORMAT_VERSION,
         "preset": preset.name,
         "config": preset.to_dict(),
-        "versions": package_versions(),
+        "versions": run_versions(),
         "expected_units": [
             {
                 "task": u.task,

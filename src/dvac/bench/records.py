@@ -22,10 +22,25 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_text",
     "to_jsonable",
+    "package_versions",
     "append_jsonl",
     "read_jsonl",
     "repair_jsonl",
 ]
+
+
+def package_versions(names: Iterable[str]) -> dict[str, str]:
+    """Python's and each named distribution's version ("not installed" when absent), for provenance."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    versions = {"python": platform.python_version()}
+    for name in names:
+        try:
+            versions[name] = version(name)
+        except PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
 
 
 def _umask() -> int:
@@ -113,8 +128,12 @@ def append_jsonl(path: str | os.PathLike, records: Iterable[dict[str, Any]]) -> 
         os.fsync(f.fileno())
 
 
-def read_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
+def read_jsonl(path: str | os.PathLike, *, on_torn: Callable[[int], None] | None = None) -> list[dict[str, Any]]:
     """All complete records of a JSON-lines file ([] if it does not exist); a torn last line is skipped.
+
+    Args:
+        path: the file.
+        on_torn: called with the line number of an unterminated (torn) last line, e.g. to note it.
 
     Raises:
         ValueError: a complete line (one that ends in a newline) is not valid JSON: the file is corrupt.
@@ -122,16 +141,15 @@ def read_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
     path = Path(path)
     if not path.exists():
         return []
-    text = path.read_text()
-    lines = text.split("\n")
-    complete, torn = lines[:-1], lines[-1]
+    lines = path.read_text(encoding="utf-8").split("\n")
+    if lines[-1] and on_torn is not None:  # an unterminated last line is an interrupted write, not data
+        on_torn(len(lines))
     out = []
-    for number, line in enumerate(complete, start=1):
+    for number, line in enumerate(lines[:-1], start=1):
         if not line.strip():
             continue
         try:
             out.append(json.loads(line))
         except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: line {number} is not valid JSON ({err.msg}); the file is corrupt") from err
-    del torn  # an unterminated last line is an interrupted write, not data
+            raise ValueError(f"{path}:{number}: invalid JSON in a complete line ({err.msg}); the file is corrupt") from err
     return out
