@@ -108,3 +108,43 @@ def test_window_view_is_a_copy_in_the_callers_framework():
     assert rule._window[0, 0, 0] == 1.0  # the rule's own window is untouched
     rule.reset()
     assert rule._window is None
+
+
+@pytest.mark.parametrize("framework", ["numpy", "torch"])
+def test_steady_whole_batch_decisions_equal_the_general_path(framework):
+    # Two rules see the same chunks; one always takes the general path (env_ids given), the other the
+    # steady whole-batch path whenever it applies. Partial resets and partial decisions break steadiness
+    # on the way; every N_exec must agree, and so must the windows afterwards.
+    rng = np.random.default_rng(3)
+    fast = dvac.DVAC(alpha=1.3, window=3, n_min=2, num_envs=5)
+    general = dvac.DVAC(alpha=1.3, window=3, n_min=2, num_envs=5)
+    convert = (lambda a: a) if framework == "numpy" else pytest.importorskip("torch").from_numpy
+    everyone = list(range(5))
+    for step in range(60):
+        v = (rng.lognormal(size=(5, 9)) * 1e-3).astype(np.float32)
+        if step % 17 == 11:
+            fast.reset([1, 3])
+            general.reset([1, 3])
+        if step % 13 == 7:  # a partial decision: rows 0 and 2 only
+            got, want = fast.decide(convert(v[[0, 2]]), [0, 2]), general.decide(convert(v[[0, 2]]), [0, 2])
+        else:
+            got, want = fast.decide(convert(v)), general.decide(convert(v), everyone)
+        assert got.dtype == want.dtype == np.int64
+        np.testing.assert_array_equal(got, want)
+    assert fast._full and fast._steady_slot is None  # the fast path was in use, with per-row slots
+    np.testing.assert_array_equal(np.asarray(fast._window), np.asarray(general._window))
+
+
+def test_steady_path_still_refuses_bad_variances():
+    rule = dvac.DVAC(window=2)
+    for _ in range(3):
+        rule.decide(np.full((2, 4), 1e-3))
+    assert rule._full and rule._steady_slot is not None
+    bad = np.full((2, 4), 1e-3)
+    bad[1, 3] = np.nan
+    with pytest.raises(ValueError, match=r"first at index \(1, 3\)"):
+        rule.decide(bad)
+    with pytest.raises(ValueError, match="H=5"):
+        rule.decide(np.full((2, 5), 1e-3))
+    with pytest.raises(ValueError, match="num_envs=2"):
+        rule.decide(np.full((3, 4), 1e-3))

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from array_api_compat import array_namespace, device, is_jax_array, is_torch_array
 
-__all__ = ["array_namespace", "device", "to_numpy", "is_array", "is_half", "at_least_float32", "same_framework"]
+__all__ = ["array_namespace", "device", "to_numpy", "host_view", "is_array", "is_half", "at_least_float32", "same_framework"]
 
 
 def is_array(x: Any) -> bool:
@@ -37,6 +37,22 @@ def to_numpy(x: Any) -> np.ndarray:
     if is_jax_array(x):
         return np.asarray(x)
     return np.asarray(x)
+
+
+def host_view(x: Any) -> np.ndarray | None:
+    """``x`` as NumPy without a copy: a NumPy array, or a CPU torch tensor outside autograd; else None.
+
+    The hot paths use it to run their few float operations through NumPy's ufuncs (the same IEEE
+    operations as torch's CPU kernels, without the dispatch cost); anything else takes the Array API path.
+    """
+    if type(x) is np.ndarray:
+        return x
+    if type(x).__module__ != "torch" or x.requires_grad:
+        return None
+    try:
+        return x.numpy()  # zero-copy; refuses CUDA, bfloat16 and conj/neg views (those take the general path)
+    except (RuntimeError, TypeError):
+        return None
 
 
 def is_half(x: Any) -> bool:

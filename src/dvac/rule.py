@@ -21,7 +21,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ._array import array_namespace, device, to_numpy
+from ._array import array_namespace, device, host_view, to_numpy
 from ._validate import check_env_ids, is_int, is_real
 from .maths import check_finite, half_dtype, lengths_host, namespace_of, threshold_host
 
@@ -125,6 +125,13 @@ class DVAC:
         self._all_rows: np.ndarray | None = None  # read-only arange(B): the rows of a whole-batch call
         self._counts = np.zeros(num_envs or 0, dtype=np.int64)  # valid sequences per row
         self._next = np.zeros(num_envs or 0, dtype=np.int64)  # ring-buffer slot to write next
+        # Steady state: every row's window is full (``_full``), which enables _decide_steady's whole-batch
+        # path; ``_steady_slot`` is the next slot when it is the same for every row (else None). Set only by
+        # _push, cleared by reset and bind.
+        self._full = False
+        self._steady_slot: int | None = None
+        self._scratch: np.ndarray | None = None  # (B, m, H) deviations of the window (never handed out)
+        self._high: np.ndarray | None = None  # (B, H + 1) bool, V > tau with a sentinel column
 
     @classmethod
     def from_config(cls, config: DVACConfig, *, num_envs: int | None = None) -> DVAC:
@@ -149,6 +156,7 @@ class DVAC:
                 raise ValueError(f"env_ids={env_ids!r} given before the number of environments is known")
             return
         rows = self._rows(env_ids, None)
+        self._full, self._steady_slot = False, None
         self._counts[rows] = 0
         self._next[rows] = 0
         if env_ids is None:
@@ -172,6 +180,7 @@ class DVAC:
             if not is_int(num_envs) or num_envs < 1:
                 raise ValueError(f"num_envs must be an integer >= 1, got num_envs={num_envs!r}")
             self.num_envs = int(num_envs)
+            self._full, self._steady_slot = False, None
             self._counts = np.zeros(self.num_envs, dtype=np.int64)
             self._next = np.zeros(self.num_envs, dtype=np.int64)
         elif self.num_envs != num_envs:
@@ -180,7 +189,61 @@ class DVAC:
 
     def decide(self, variance: Any, env_ids: Any = None) -> np.ndarray:
         """N_exec per row. ``variance``: (b, H), rows of ``env_ids`` (default: all B). Returns int64 (b,)."""
+        if env_ids is None and self._full:
+            n_exec = self._decide_steady(variance)
+            if n_exec is not None:
+                return n_exec
         return self._decide(variance, env_ids, detailed=False).n_exec
+
+    def _decide_steady(self, variance: Any) -> np.ndarray | None:
+        """:meth:`decide` of the whole batch once every window is full, or None where it does not apply.
+
+        The same float operations as the general path in the same order (tests compare the bits), in
+        place on buffers the rule keeps, without its per-call checks of what cannot have changed since:
+        it applies only to NumPy or CPU-torch variances of exactly the window's (B, H), dtype and framework.
+        """
+        window = self._host
+        if type(variance) is not self._kind:
+            return None
+        host = host_view(variance)
+        if host is None or host.dtype is not window.dtype or host.shape != (window.shape[0], window.shape[2]):
+            return None
+        # min >= 0 rules out NaN (which compares False) and negatives; max < inf then rules out +inf.
+        if not (host.min() >= 0 and host.max() < np.inf):
+            check_finite(host, non_negative=True)  # raises, naming the first bad entry
+        b, m, horizon = window.shape
+        if self._scratch is None or self._scratch.shape != window.shape or self._scratch.dtype != window.dtype:
+            self._scratch = np.empty_like(window)
+            self._high = np.empty((b, horizon + 1), dtype=bool)
+            self._high[:, horizon] = True  # sentinel: "no high index" reads as H (as lengths_host)
+        # tau = mu + alpha * sigma over the full windows (the steady-state formula of _adaptive_tau)
+        n_values = float(m * horizon)
+        mu = np.add.reduce(window, axis=(1, 2)) / n_values
+        dev = np.subtract(window, mu[:, None, None], out=self._scratch)
+        np.square(dev, out=dev)
+        sigma = np.add.reduce(dev, axis=(1, 2))
+        np.divide(sigma, n_values, out=sigma)
+        np.sqrt(sigma, out=sigma)
+        np.multiply(sigma, self.alpha, out=sigma)
+        tau = np.add(mu, sigma, out=sigma)
+        # N_exec as lengths_host computes it
+        high = self._high
+        np.greater(host, tau[:, None], out=high[:, :horizon])
+        n_exec = high.argmax(axis=1)
+        np.maximum(n_exec, self.n_min, out=n_exec)
+        np.minimum(n_exec, horizon if self.n_max is None else self.n_max, out=n_exec)
+        # the chunk joins the window: in the one slot every row writes next, or row by row
+        slot = self._steady_slot
+        if slot is None:
+            window[self._rows(None, b), self._next] = host
+            self._next += 1
+            self._next %= m
+        else:
+            window[:, slot] = host
+            slot = (slot + 1) % m
+            self._next.fill(slot)
+            self._steady_slot = slot
+        return n_exec.astype(np.int64, copy=False)
 
     def decide_detailed(self, variance: Any, env_ids: Any = None) -> Decision:
         """Like :meth:`decide`, also returning tau and V_total per row (host copies, for recording)."""
@@ -234,7 +297,9 @@ class DVAC:
             raise ValueError(f"variance must have shape (B, H), got variance.shape={tuple(variance.shape)}")
         if variance.shape[1] < 1:
             raise ValueError(f"variance must have H >= 1 future indices, got variance.shape={tuple(variance.shape)}")
-        host = to_numpy(variance)
+        host = host_view(variance)
+        if host is None:
+            host = to_numpy(variance)
         if half_dtype(host.dtype):
             host = host.astype(np.float32)  # exact: every 16-bit float is a float32
         # min >= 0 rules out NaN (which compares False) and negatives; max < inf then rules out +inf.
@@ -292,10 +357,12 @@ class DVAC:
             self._next += 1
             self._next %= m
             np.minimum(self._counts + 1, m, out=self._counts)
-            return
-        self._host[rows, self._next[rows]] = variance
-        self._next[rows] = (self._next[rows] + 1) % m
-        self._counts[rows] = np.minimum(self._counts[rows] + 1, m)
+        else:
+            self._host[rows, self._next[rows]] = variance
+            self._next[rows] = (self._next[rows] + 1) % m
+            self._counts[rows] = np.minimum(self._counts[rows] + 1, m)
+        self._full = bool(self._counts.min() == m)
+        self._steady_slot = int(self._next[0]) if self._full and (self._next == self._next[0]).all() else None
 
     def _rows(self, env_ids: Any, batch: int | None) -> np.ndarray:
         total = self.num_envs

@@ -15,13 +15,14 @@ No extra network evaluations: the estimates reuse the velocities the Euler loop 
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from ._array import at_least_float32, device, is_array, same_framework
+from ._array import at_least_float32, device, host_view, is_array, same_framework
 from ._validate import require_int, require_tail
 from .maths import check_convention, half_dtype, namespace_of, tail_variance
 
@@ -95,10 +96,8 @@ def sample(
     Returns:
         SampleResult with actions (B, H, D), estimates (B, K, H, D), times (K,), variance (B, H) | None, nfe = M.
     """
-    check_convention(convention)
-    num_steps = require_int("num_steps", num_steps, low=1)
-    if tail is not None:
-        tail = require_tail(tail, num_steps)
+    plan = _plan(num_steps, tail, convention)  # validated and cached: the per-call checks cost ~0.3 us
+    times, first_kept, keep = plan.times, plan.first_kept, plan.keep
     try:
         xp = namespace_of(noise)
     except TypeError:
@@ -108,17 +107,14 @@ def sample(
     if noise.ndim != 3:
         raise ValueError(f"noise must have shape (B, H, D), got noise.shape={tuple(noise.shape)}")
     batch = noise.shape[0]
-    dt = (-1.0 if convention == "noise_at_1" else 1.0) / num_steps
-    times = euler_times(num_steps, convention)
-    keep = num_steps if tail is None else tail
-    first_kept = num_steps - keep
+    dt = plan.dt
     kept: list[Any] = []  # with on_step: the clean estimates of the tail steps only
     kept_x: list[Any] = []  # without: the tail's x_i and v_i (references, no work per step)
     kept_v: list[Any] = []
     x = noise
-    dev = device(noise)  # looked up once: per-step lookups cost more than the estimates themselves
-    on_host = isinstance(noise, np.ndarray)  # NumPy's own full: the Array API wrapper costs more than it does
+    on_host = type(noise) is np.ndarray  # NumPy's own full: the Array API wrapper costs more than it does
     new_full = getattr(noise, "new_full", None) if type(noise).__module__ == "torch" else None
+    dev = None if on_host or new_full is not None else device(noise)
     for i, t in enumerate(times):
         if on_host:
             t_batch = np.full((batch,), t, dtype=noise.dtype)
@@ -142,6 +138,17 @@ def sample(
             kept_x.append(x)
             kept_v.append(v)
         x = x + dt * v
+    if on_step is None and weights is None:
+        host = _host_capture(kept_x, kept_v, plan, tail is not None)
+        if host is not None:  # NumPy, or torch CPU through zero-copy views: the same float ops, no dispatch
+            estimates, variance, kept_times = host
+            if on_host:
+                return SampleResult(actions=x, estimates=estimates, times=kept_times, variance=variance,
+                                    nfe=num_steps)
+            wrap = _torch_from_numpy()
+            return SampleResult(actions=x, estimates=wrap(estimates), times=wrap(kept_times),
+                                variance=None if variance is None else wrap(variance), nfe=num_steps)
+    dev = device(noise) if dev is None else dev
     if on_step is not None:
         estimates = xp.stack(kept, axis=1)
         del kept
@@ -156,6 +163,85 @@ def sample(
     else:
         variance = tail_variance(estimates, tail, weights=weights)
     return SampleResult(actions=x, estimates=estimates, times=kept_times, variance=variance, nfe=num_steps)
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """What one (num_steps, tail, convention) needs, validated once: its times and kept steps."""
+
+    times: tuple[float, ...]
+    dt: float
+    first_kept: int
+    keep: int
+    convention: str
+    kept_times: dict[Any, np.ndarray]  # per NumPy dtype: the kept t_i, (K,), read-only (copied out)
+
+
+_PLANS: dict[tuple[Any, Any, Any], _Plan] = {}
+
+
+def _plan(num_steps: Any, tail: Any, convention: Any) -> _Plan:
+    """The validated plan of a sampling call, cached by its exact arguments (ints and strs only)."""
+    key = (num_steps, tail, convention)
+    if type(num_steps) is int and (tail is None or type(tail) is int) and type(convention) is str:
+        plan = _PLANS.get(key)
+        if plan is not None:
+            return plan
+    check_convention(convention)
+    num_steps = require_int("num_steps", num_steps, low=1)
+    if tail is not None:
+        tail = require_tail(tail, num_steps)
+    times = tuple(euler_times(num_steps, convention))
+    keep = num_steps if tail is None else tail
+    plan = _Plan(times=times, dt=(-1.0 if convention == "noise_at_1" else 1.0) / num_steps,
+                 first_kept=num_steps - keep, keep=keep, convention=convention, kept_times={})
+    if type(key[0]) is int and (tail is None or type(key[1]) is int):
+        if len(_PLANS) > 256:
+            _PLANS.clear()
+        _PLANS[key] = plan
+    return plan
+
+
+def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool) -> tuple[Any, ...] | None:
+    """Estimates (B, K, H, D), variance (B, H) | None and times (K,) in NumPy, or None where it cannot.
+
+    Applies to NumPy arrays and CPU torch tensors of one float32/float64 dtype and shape (16-bit inputs
+    are widened by the general path). Each z_i = x_i - t_i v_i is written straight into a (K, B, H, D)
+    buffer, whose per-step slices are contiguous (strided slices cost ~3x more at these sizes); the
+    estimates are returned as its (B, K, H, D) view. The float operations are those of :func:`_estimates`
+    and :func:`_variance_of` in the same order (elementwise IEEE products and differences, sums over K in
+    sequence): torch's CPU kernels give the same bits, and tests compare the paths.
+    """
+    first = host_view(xs[0])
+    if first is None or first.dtype not in (np.float32, np.float64):
+        return None
+    dtype, shape, keep = first.dtype, first.shape, plan.keep
+    est = np.empty((keep, *shape), dtype=dtype)
+    noise_at_1 = plan.convention == "noise_at_1"
+    for j, t in enumerate(plan.times[plan.first_kept:]):
+        x, v = host_view(xs[j]), host_view(vs[j])
+        if x is None or v is None or x.dtype is not dtype or v.dtype is not dtype or x.shape != shape \
+                or v.shape != shape:
+            return None
+        z = est[j]
+        if noise_at_1:
+            np.subtract(x, np.multiply(v, t, out=z), out=z)  # t: a Python float, cast to dtype (weak scalar)
+        else:
+            np.add(x, np.multiply(v, 1.0 - t, out=z), out=z)
+    xs.clear()
+    vs.clear()
+    times = plan.kept_times.get(dtype)
+    if times is None:
+        times = plan.kept_times[dtype] = np.asarray(plan.times[plan.first_kept:], dtype=dtype)
+        times.flags.writeable = False
+    variance = _steps_first_variance(est) if with_variance else None
+    return est.transpose(1, 0, 2, 3), variance, times.copy()
+
+
+def _torch_from_numpy() -> Callable[[np.ndarray], Any]:
+    """``torch.from_numpy`` (zero-copy). Only reached for torch inputs, so torch is loaded already; the
+    core never imports a framework itself (tests/test_layers.py)."""
+    return sys.modules["torch"].from_numpy
 
 
 _FACTORS: dict[Any, Any] = {}
@@ -203,15 +289,28 @@ def _stack(arrays: list[Any], xp: Any) -> Any:
     return xp.stack(arrays, axis=1)
 
 
+def _steps_first_variance(est: np.ndarray) -> np.ndarray:
+    """Tail variance (B, H) of NumPy estimates laid out steps first, ``est`` (L, B, H, D).
+
+    np.mean's Python layer is most of its cost at these sizes: the same ufuncs, sums over L in sequence
+    (as NumPy reduces a non-innermost axis), in place where they can be.
+    """
+    count = est.shape[0]
+    mean = np.add.reduce(est, axis=0)
+    np.divide(mean, count, out=mean)
+    dev = np.subtract(est, mean)
+    np.square(dev, out=dev)
+    per_dim = np.add.reduce(dev, axis=0)
+    np.divide(per_dim, count, out=per_dim)
+    return np.add.reduce(per_dim, axis=-1)
+
+
 def _variance_of(estimates: Any, xp: Any) -> Any:
     """tail_variance(estimates, L) of exactly the L stacked estimates (B, L, H, D), at least float32."""
-    if isinstance(estimates, np.ndarray):  # np.mean's Python layer is most of its cost here: the same ufuncs
-        count = estimates.shape[1]
-        mean = np.add.reduce(estimates, axis=1, keepdims=True) / count
-        return np.add.reduce(np.add.reduce((estimates - mean) ** 2, axis=1) / count, axis=-1)
-    if type(estimates).__module__ == "torch":  # tensor methods: the same torch kernels, no wrapper layer
-        mean = estimates.mean(dim=-3, keepdim=True)
-        return ((estimates - mean) ** 2).mean(dim=-3).sum(dim=-1)
+    host = host_view(estimates)
+    if host is not None and host.dtype in (np.float32, np.float64):  # NumPy, or a CPU torch tensor's view
+        variance = _steps_first_variance(host.transpose(1, 0, 2, 3))
+        return variance if host is estimates else _torch_from_numpy()(variance)
     mean = xp.mean(estimates, axis=-3, keepdims=True)
     return xp.sum(xp.mean((estimates - mean) ** 2, axis=-3), axis=-1)
 
