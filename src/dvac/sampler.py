@@ -97,7 +97,7 @@ def sample(
         SampleResult with actions (B, H, D), estimates (B, K, H, D), times (K,), variance (B, H) | None, nfe = M.
     """
     plan = _plan(num_steps, tail, convention)  # validated and cached: the per-call checks cost ~0.3 us
-    times, first_kept, keep = plan.times, plan.first_kept, plan.keep
+    times, first_kept = plan.times, plan.first_kept
     try:
         xp = namespace_of(noise)
     except TypeError:
