@@ -41,6 +41,9 @@ def test_smoke_bench_end_to_end(smoke_run, capsys):
     assert {p["dvac_method"] for p in summary["paired"]} >= {"dvac-alpha2"}
     manifest = json.loads((smoke_run / "run.json").read_text())
     assert manifest["status"] == "complete" and manifest["policy_latency_s"] > 0
+    stages = manifest["stage_s"]  # this invocation's wall time per stage (benchmarks/bench_wall.py reads them)
+    assert all(stages[s] >= 0 for s in ("data", "train", "eval")) and stages["workers"] == 1
+    assert sum(stages[s] for s in ("data", "train", "eval")) <= manifest["wall_time_s"]
     html = (smoke_run / "report.html").read_text()
     md = (smoke_run / "report.md").read_text()
     figures = sorted((smoke_run / "figures").glob("*.png"))
@@ -225,7 +228,8 @@ def test_eval_checks_every_argument_before_any_work(tiny_checkpoint, tmp_path, c
     assert not run_dir.exists()  # nothing written, nothing started
 
 
-@pytest.mark.parametrize("extra", [["--workers", "-1"], ["--episodes", "0"], ["--preset", "huge"]])
+@pytest.mark.parametrize("extra", [["--workers", "-1"], ["--episodes", "0"], ["--preset", "huge"],
+                                   ["--train-steps", "0"], ["--demos", "0"]])
 def test_bench_checks_its_arguments_before_any_work(tmp_path, capsys, extra):
     run_dir = tmp_path / "run"
     assert main(["bench", "--preset", "smoke", "--run-dir", str(run_dir), "--no-progress", *extra]) == 2
@@ -259,3 +263,16 @@ def test_stale_bench_episodes_are_refused_and_redo_redoes_them(smoke_run, capsys
     assert main(["bench", "--preset", "smoke", "--run-dir", str(smoke_run), "--no-progress", "--redo"]) == 0
     redone = [json.loads(line) for line in path.read_text().splitlines()]
     assert len(redone) == 3 and {r["fingerprint"]["eval"]["num_steps"] for r in redone} == {6}
+
+
+@pytest.mark.slow
+def test_bench_reduced_budgets_are_recorded(tmp_path):
+    # A reduced run of a preset's structure: --demos and --train-steps reach the recipe recorded in run.json.
+    run_dir = tmp_path / "run"
+    assert main(["bench", "--preset", "smoke", "--run-dir", str(run_dir), "--no-progress", "--episodes", "1",
+                 "--demos", "2", "--train-steps", "15", "--methods", "fixed-4"]) == 0
+    config = json.loads((run_dir / "run.json").read_text())["config"]
+    assert config["demos_per_task"] == 2 and config["train"]["steps"] == 15 and config["episodes"] == 1
+    assert config["train"]["batch_size"] == 32  # the preset's other training overrides are kept
+    meta = json.loads(next((run_dir / "data").rglob("meta.json")).read_text())
+    assert meta["request"]["num_episodes"] == 2 and meta["counts"]["episodes_kept"] == 2

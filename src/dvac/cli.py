@@ -19,6 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
+from ._validate import require_int
+
 try:
     import tyro
 
@@ -169,6 +171,10 @@ class Bench:
     """With --runner ray: join this running Ray cluster."""
     episodes: _arg(int | None, metavar="INT", hint="(default: the preset's)") = None
     """Episodes per method per case."""
+    demos: _arg(int | None, metavar="INT", hint="(default: the preset's)") = None
+    """Successful demonstrations per task (a reduced run of a preset's structure)."""
+    train_steps: _arg(int | None, metavar="INT", hint="(default: the preset's)") = None
+    """Training steps per policy (a reduced run of a preset's structure)."""
     tasks: _arg(tuple[str, ...] | None, metavar="TASK [TASK ...]", hint="(default: the preset's)") = None
     """Benchmark these MetaWorld tasks with the preset's recipe (cases: every task x condition)."""
     conditions: _arg(tuple[str, ...] | None, metavar="CONDITION [CONDITION ...]", hint="(default: the preset's)") = None
@@ -299,8 +305,12 @@ def _run(cmd: Any) -> int:
 
             for method in cmd.methods:
                 parse_method(method)  # an unknown method fails before any work, naming the valid syntaxes
-        preset = preset.with_overrides(episodes=cmd.episodes, latency_steps=cmd.latency_steps,
-                                       methods=None if cmd.methods is None else tuple(cmd.methods))
+        if cmd.train_steps is not None:
+            require_int("train_steps", cmd.train_steps, low=1)  # checked now, not after the data stage
+        preset = preset.with_overrides(episodes=cmd.episodes, latency_steps=cmd.latency_steps, demos_per_task=cmd.demos,
+                                       methods=None if cmd.methods is None else tuple(cmd.methods),
+                                       train=None if cmd.train_steps is None else {**preset.train,
+                                                                                   "steps": cmd.train_steps})
         run_dir = cmd.run_dir or Path("runs") / preset.name
         summary = run_bench(preset, run_dir, workers=cmd.workers, redo=cmd.redo, progress=cmd.progress,
                             runner_factory=lambda n: make_runner(n, cmd.runner, ray_address=cmd.ray_address))

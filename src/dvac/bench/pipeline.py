@@ -248,10 +248,14 @@ def _run_bench(preset: BenchPreset, run_dir: Path, *, workers: int | None, redo:
     runner = runner_factory(n_workers)
     # One session for every stage (a Ray runner starts its cluster once); training runs on the same runner.
     session = getattr(runner, "session", None)
+    stage_s: dict[str, float] = {}  # wall time per stage of this invocation (a resumed stage counts its rest)
     with session() if session is not None else contextlib.nullcontext():
+        mark = time.time()
         datasets = prepare_data(preset, run_dir, redo=redo, progress=progress)
+        stage_s["data"], mark = time.time() - mark, time.time()
         checkpoints = train_policies(preset, run_dir, datasets, redo=redo, progress=progress,
                                      runner=runner if n_workers > 1 else None)
+        stage_s["train"], mark = time.time() - mark, time.time()
         units = evaluation_units(preset, run_dir, checkpoints)
         prepare_units(units, redo=redo)
         write_run_manifest(run_dir, preset, units)
@@ -260,7 +264,9 @@ def _run_bench(preset: BenchPreset, run_dir: Path, *, workers: int | None, redo:
             f"worker(s): {run_dir / 'episodes'}"
         )
         evaluate_units(units, runner, progress=progress)
-    write_run_manifest(run_dir, preset, units, wall_time_s=time.time() - started)
+        stage_s["eval"] = time.time() - mark
+    write_run_manifest(run_dir, preset, units, wall_time_s=time.time() - started,
+                       stage_s={**stage_s, "workers": n_workers, "runner": type(runner).__name__})
     if report:  # the report writes summary.json too: load and summarize the run once, there
         import json
 
@@ -280,9 +286,11 @@ def _run_bench(preset: BenchPreset, run_dir: Path, *, workers: int | None, redo:
 
 
 def write_run_manifest(
-    run_dir: Path, preset: BenchPreset, units: list[WorkUnit], *, wall_time_s: float | None = None
+    run_dir: Path, preset: BenchPreset, units: list[WorkUnit], *, wall_time_s: float | None = None,
+    stage_s: dict[str, Any] | None = None,
 ) -> None:
-    """run.json: what the run is, what it expects, and measured timing (policy latency from the episodes)."""
+    """run.json: what the run is, what it expects, and measured timing (policy latency from the episodes;
+    ``stage_s``: this invocation's wall seconds per stage, with its worker count and runner)."""
     latency, calls = 0.0, 0
     for u in units:
         for rec in read_jsonl(
@@ -309,6 +317,7 @@ def write_run_manifest(
         "control_period_s": 0.0125,
         "policy_latency_s": latency / calls if calls else None,
         "wall_time_s": wall_time_s,
+        "stage_s": stage_s,
         "status": "complete" if wall_time_s is not None else "running",
     }
     atomic_write_json(run_dir / "run.json", manifest)
