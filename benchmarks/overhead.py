@@ -18,16 +18,23 @@ compare the columns of one run only.
 
 from __future__ import annotations
 
-import argparse
-import time
-import tracemalloc
-from collections.abc import Callable
-from typing import Any
+import os
 
-import numpy as np
-import torch
+# One BLAS thread, like the one torch thread below: NumPy's MLP matmuls would otherwise spread over both
+# cores (and spin between calls), which is not the single-threaded cost this script compares.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-import dvac
+import argparse  # noqa: E402  (after the thread settings, which must precede NumPy's import)
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import dvac  # noqa: E402
 
 B, H, D, M, L = 8, 16, 7, 10, 5
 
