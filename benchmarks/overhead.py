@@ -8,7 +8,8 @@ Measured side by side in one run, calls interleaved, at B=8, H=16, D=7, M=10, L=
 * ``MLP x10``: a ~11M-parameter MLP (width x ~3.2), where the fixed cost should vanish in the ratio.
 
 For each it prints the median plain-Euler time, the median paired difference (capture + decision minus
-plain, in microseconds; target <= 20 us) and the time ratio (target <= 1.02 with the MLP). The memory line
+plain, in microseconds; target <= 20 us), the A/A floor (the same difference between two identical plain
+calls: what the column can resolve) and the time ratio (target <= 1.02 with the MLP). The memory line
 measures (NumPy, tracemalloc) the peak bytes the capture holds beyond the plain loop, against
 L*B*H*D values.
 
@@ -85,10 +86,17 @@ def plain_euler(velocity: Callable[[Any, Any], Any], noise: Any, num_steps: int,
 
 
 def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[..., Any], repeats: int) -> dict[str, float]:
-    """Median plain time, median paired (capture + decide - plain) difference, over interleaved calls."""
+    """Median plain time, median paired (capture + decide - plain) difference and the A/A noise floor.
+
+    Three calls per round in a rotating order (plain, a second plain, captured): the floor is the median
+    paired difference of the two identical plain calls, the resolution of the difference column.
+    """
     rule = dvac.DVAC(alpha=2.0)
 
     def plain() -> None:
+        plain_euler(velocity, noise, M, full)
+
+    def plain_again() -> None:
         plain_euler(velocity, noise, M, full)
 
     def captured() -> None:
@@ -97,18 +105,20 @@ def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[...,
     for _ in range(max(10, repeats // 10)):  # warm-up; the rule's windows fill (steady state)
         plain()
         captured()
-    plain_s, diff_s = [], []
-    for r in range(repeats):  # alternate which side goes first, so drift hits both alike
-        order = (plain, captured) if r % 2 else (captured, plain)
+    calls = (plain, plain_again, captured)
+    plain_s, diff_s, floor_s = [], [], []
+    for r in range(repeats):  # rotate which call goes first, so drift hits all alike
         spent = {}
-        for fn in order:
+        for fn in calls[r % 3:] + calls[:r % 3]:
             t0 = time.perf_counter()
             fn()
             spent[fn] = time.perf_counter() - t0
         plain_s.append(spent[plain])
         diff_s.append(spent[captured] - spent[plain])
+        floor_s.append(spent[plain_again] - spent[plain])
     med_plain, med_diff = float(np.median(plain_s)), float(np.median(diff_s))
-    return {"plain": med_plain, "diff": med_diff, "ratio": (med_plain + med_diff) / med_plain}
+    return {"plain": med_plain, "diff": med_diff, "ratio": (med_plain + med_diff) / med_plain,
+            "floor": float(np.median(floor_s))}
 
 
 def memory_line() -> str:
@@ -166,7 +176,8 @@ def main() -> None:
                 assert np.array_equal(np.asarray(ref), np.asarray(got)), "dvac.sample must return the plain chunk"
                 m = measure(velocity, noise, full, args.repeats)
                 print(f"  {name:8s} ({params / 1e6:5.2f}M) {framework:5s}: plain {m['plain'] * 1e6:9.1f} us, "
-                      f"capture + decide {m['diff'] * 1e6:+7.1f} us (target <= 20), ratio {m['ratio']:.3f}"
+                      f"capture + decide {m['diff'] * 1e6:+7.1f} us (target <= 20; A/A floor {m['floor'] * 1e6:+6.1f}), "
+                      f"ratio {m['ratio']:.3f}"
                       + ("   (target <= 1.02)" if name == "MLP" else ""))
     print(memory_line())
 
