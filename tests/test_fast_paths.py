@@ -148,3 +148,56 @@ def test_steady_path_still_refuses_bad_variances():
         rule.decide(np.full((2, 5), 1e-3))
     with pytest.raises(ValueError, match="num_envs=2"):
         rule.decide(np.full((3, 4), 1e-3))
+
+
+@pytest.mark.parametrize("framework", ["numpy", "torch"])
+def test_host_capture_keeps_no_step_arrays_alive(framework):
+    # The host path writes each z_i as v_i arrives: no x_i or v_i outlives its Euler step (peak memory
+    # ~L*B*H*D, not 3 L*B*H*D). Weak references count what is still alive at each velocity call.
+    import gc
+    import weakref
+
+    if framework == "torch":
+        torch = pytest.importorskip("torch")
+        noise = torch.randn(2, 16, 7)
+    else:
+        noise = np.random.default_rng(3).normal(size=(2, 16, 7))
+    seen: list[tuple[weakref.ref, weakref.ref]] = []
+
+    def velocity(x, t):
+        gc.collect()
+        i = len(seen)
+        for j, (x_ref, v_ref) in enumerate(seen):
+            assert j == 0 or x_ref() is None, f"x_{j} alive at step {i}"  # x_0 is the caller's noise
+            assert j == i - 1 or v_ref() is None, f"v_{j} alive at step {i}"  # v_{i-1}: the loop's local
+        v = x * 0.9
+        seen.append((weakref.ref(x), weakref.ref(v)))
+        return v
+
+    out = dvac.sample(velocity, noise, 8, tail=4)
+    assert len(seen) == 8 and tuple(out.estimates.shape) == (2, 4, 16, 7)
+
+
+@pytest.mark.parametrize("framework", ["numpy", "torch"])
+def test_host_capture_gives_way_when_a_later_step_changes_dtype(framework):
+    # A velocity whose dtype changes inside the tail: the rows written so far join the general path's
+    # per-step estimates, the same values as the step-by-step formula (on_step) gives.
+    if framework == "torch":
+        torch = pytest.importorskip("torch")
+        noise = torch.randn(3, 8, 5)
+
+        def velocity(x, t):
+            v = torch.tanh(x) + t[:, None, None]
+            return v.double() if float(t[0]) < 0.35 else v.to(x.dtype)
+    else:
+        noise = np.random.default_rng(4).normal(size=(3, 8, 5)).astype(np.float32)
+
+        def velocity(x, t):
+            v = np.tanh(x) + t[:, None, None]
+            return v.astype(np.float64) if float(t[0]) < 0.35 else v.astype(x.dtype)
+
+    fast = dvac.sample(velocity, noise, 8, tail=5)
+    slow = dvac.sample(velocity, noise, 8, tail=5, on_step=lambda info: None)
+    for name in ("actions", "estimates", "variance", "times"):
+        a, b = np.asarray(getattr(fast, name)), np.asarray(getattr(slow, name))
+        assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name

@@ -160,7 +160,7 @@ class Bench:
     """Run the whole embedded benchmark (collect, train, eval, report) for a preset; resumable."""
 
     preset: _arg(str, metavar=_preset_metavar()) = "quick"
-    """smoke (minutes, used by the tests), quick (`make bench`, < 20 min on 2 cores) or full (hours)."""
+    """smoke (minutes, used by the tests), quick (`make bench`, ~25 min on 2 cores), peers, perturb or full (hours)."""
     run_dir: _arg(Path | None, metavar="PATH", hint="(default: runs/PRESET)") = None
     """Run directory."""
     workers: _arg(int | None, metavar="INT", hint="(default: the preset's)") = None
