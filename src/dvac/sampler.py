@@ -108,12 +108,9 @@ def sample(
         raise ValueError(f"noise must have shape (B, H, D), got noise.shape={tuple(noise.shape)}")
     batch = noise.shape[0]
     dt = plan.dt
-    kept: list[Any] = []  # with on_step, or after a host capture gave up: the tail's clean estimates
-    kept_x: list[Any] = []  # general path: the tail's x_i and v_i (references, no work per step)
+    kept: list[Any] = []  # with on_step: the clean estimates of the tail steps only
+    kept_x: list[Any] = []  # without: the tail's x_i and v_i (references, no work per step)
     kept_v: list[Any] = []
-    # Host capture (NumPy, CPU torch; no hook, no weights): each z_i is written into a steps-first buffer as
-    # soon as v_i exists, so neither x_i nor v_i outlives its step (peak memory ~L*B*H*D, not 3L*B*H*D).
-    host = _HostCapture(plan) if on_step is None and weights is None else None
     x = noise
     on_host = type(noise) is np.ndarray  # NumPy's own full: the Array API wrapper costs more than it does
     new_full = getattr(noise, "new_full", None) if type(noise).__module__ == "torch" else None
@@ -128,10 +125,7 @@ def sample(
         v = velocity_fn(x, t_batch)
         if i == 0:
             _check_velocity(v, x)
-        if i >= first_kept and host is not None and not host.add(x, v, t):
-            kept = host.give_up()  # the rows written so far, as arrays of x's kind; the rest step by step
-            host = None
-        if on_step is not None or (i >= first_kept and host is None and kept):
+        if on_step is not None:
             # clean_estimate(x, v, t) inlined: the hot loop skips re-validating what was checked above.
             # Widened first: in 16-bit floats x - t*v of two nearly equal numbers keeps ~3 digits.
             xw = at_least_float32(x) if half_dtype(x.dtype) else x
@@ -139,24 +133,23 @@ def sample(
             z = xw - t * vw if convention == "noise_at_1" else xw + (1.0 - t) * vw
             if i >= first_kept:  # estimates before the tail are never needed: not even computed
                 kept.append(z)
-            if on_step is not None:
-                on_step(StepInfo(index=i, t=t, x=x, velocity=v, estimate=z))
-        elif i >= first_kept and host is None:
+            on_step(StepInfo(index=i, t=t, x=x, velocity=v, estimate=z))
+        elif i >= first_kept:
             kept_x.append(x)
             kept_v.append(v)
         x = x + dt * v
-    if host is not None:  # NumPy, or torch CPU through zero-copy views: the same float ops, no dispatch
-        estimates, kept_times = host.result()
-        variance = _steps_first_variance(estimates) if tail is not None else None
-        estimates = estimates.transpose(1, 0, 2, 3)
-        if on_host:
-            return SampleResult(actions=x, estimates=estimates, times=kept_times, variance=variance,
-                                nfe=num_steps)
-        wrap = _torch_from_numpy()
-        return SampleResult(actions=x, estimates=wrap(estimates), times=wrap(kept_times),
-                            variance=None if variance is None else wrap(variance), nfe=num_steps)
+    if on_step is None and weights is None:
+        host = _host_capture(kept_x, kept_v, plan, tail is not None)
+        if host is not None:  # NumPy, or torch CPU through zero-copy views: the same float ops, no dispatch
+            estimates, variance, kept_times = host
+            if on_host:
+                return SampleResult(actions=x, estimates=estimates, times=kept_times, variance=variance,
+                                    nfe=num_steps)
+            wrap = _torch_from_numpy()
+            return SampleResult(actions=x, estimates=wrap(estimates), times=wrap(kept_times),
+                                variance=None if variance is None else wrap(variance), nfe=num_steps)
     dev = device(noise) if dev is None else dev
-    if kept:
+    if on_step is not None:
         estimates = xp.stack(kept, axis=1)
         del kept
     else:
@@ -209,63 +202,40 @@ def _plan(num_steps: Any, tail: Any, convention: Any) -> _Plan:
     return plan
 
 
-class _HostCapture:
-    """The tail's clean estimates of NumPy arrays or CPU torch tensors, written as the steps go.
+def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool) -> tuple[Any, ...] | None:
+    """Estimates (B, K, H, D), variance (B, H) | None and times (K,) in NumPy, or None where it cannot.
 
-    Applies to one float32/float64 dtype and shape throughout (16-bit inputs are widened by the general
-    path). Each z_i = x_i - t_i v_i goes straight into a (K, B, H, D) buffer, whose per-step slices are
-    contiguous (strided slices cost ~3x more at these sizes); the estimates are returned as its (B, K, H, D)
-    view. The float operations are those of the per-step formula and of :func:`_variance_of`, in the same
-    order (elementwise IEEE products and differences, sums over K in sequence): torch's CPU kernels give the
-    same bits, and tests compare the paths.
+    Applies to NumPy arrays and CPU torch tensors of one float32/float64 dtype and shape (16-bit inputs
+    are widened by the general path). Each z_i = x_i - t_i v_i is written straight into a (K, B, H, D)
+    buffer, whose per-step slices are contiguous (strided slices cost ~3x more at these sizes); the
+    estimates are returned as its (B, K, H, D) view. The float operations are those of :func:`_estimates`
+    and :func:`_variance_of` in the same order (elementwise IEEE products and differences, sums over K in
+    sequence): torch's CPU kernels give the same bits, and tests compare the paths.
     """
-
-    __slots__ = ("plan", "est", "count", "kind")
-
-    def __init__(self, plan: _Plan) -> None:
-        self.plan = plan
-        self.est: np.ndarray | None = None
-        self.count = 0
-        self.kind: type | None = None
-
-    def add(self, x: Any, v: Any, t: float) -> bool:
-        """Write z of this step; False (nothing written) where the host path does not apply."""
-        xh, vh = host_view(x), host_view(v)
-        if xh is None or vh is None:
-            return False
-        est = self.est
-        if est is None:
-            if xh.dtype not in (np.float32, np.float64) or vh.dtype is not xh.dtype or vh.shape != xh.shape:
-                return False
-            est = self.est = np.empty((self.plan.keep, *xh.shape), dtype=xh.dtype)
-            self.kind = type(x)
-        elif xh.dtype is not est.dtype or vh.dtype is not est.dtype or xh.shape != est.shape[1:] \
-                or type(x) is not self.kind:
-            return False
-        z = est[self.count]
-        if self.plan.convention == "noise_at_1":
-            np.subtract(xh, np.multiply(vh, t, out=z), out=z)  # t: a Python float, cast to dtype (weak scalar)
+    first = host_view(xs[0])
+    if first is None or first.dtype not in (np.float32, np.float64):
+        return None
+    dtype, shape, keep = first.dtype, first.shape, plan.keep
+    est = np.empty((keep, *shape), dtype=dtype)
+    noise_at_1 = plan.convention == "noise_at_1"
+    for j, t in enumerate(plan.times[plan.first_kept:]):
+        x, v = host_view(xs[j]), host_view(vs[j])
+        if x is None or v is None or x.dtype is not dtype or v.dtype is not dtype or x.shape != shape \
+                or v.shape != shape:
+            return None
+        z = est[j]
+        if noise_at_1:
+            np.subtract(x, np.multiply(v, t, out=z), out=z)  # t: a Python float, cast to dtype (weak scalar)
         else:
-            np.add(xh, np.multiply(vh, 1.0 - t, out=z), out=z)
-        self.count += 1
-        return True
-
-    def give_up(self) -> list[Any]:
-        """The estimates written so far, each (B, H, D) of the input's kind (the general path goes on)."""
-        if self.est is None:
-            return []
-        rows = [self.est[j] for j in range(self.count)]
-        return rows if self.kind is np.ndarray else [_torch_from_numpy()(r) for r in rows]
-
-    def result(self) -> tuple[np.ndarray, np.ndarray]:
-        """Estimates (K, B, H, D), steps first, and their times (K,)."""
-        est = self.est
-        times = self.plan.kept_times.get(est.dtype)
-        if times is None:
-            times = self.plan.kept_times[est.dtype] = np.asarray(self.plan.times[self.plan.first_kept:],
-                                                                 dtype=est.dtype)
-            times.flags.writeable = False
-        return est, times.copy()
+            np.add(x, np.multiply(v, 1.0 - t, out=z), out=z)
+    xs.clear()
+    vs.clear()
+    times = plan.kept_times.get(dtype)
+    if times is None:
+        times = plan.kept_times[dtype] = np.asarray(plan.times[plan.first_kept:], dtype=dtype)
+        times.flags.writeable = False
+    variance = _steps_first_variance(est) if with_variance else None
+    return est.transpose(1, 0, 2, 3), variance, times.copy()
 
 
 def _torch_from_numpy() -> Callable[[np.ndarray], Any]:
