@@ -138,9 +138,11 @@ def test_names_configs_and_chunk_size_checks():
 
 @pytest.mark.parametrize("batch_block", [None, 8])
 def test_sample_zero_is_the_single_sample_chunk_of_the_same_noise(batch_block):
-    """With FlowChunkPolicy, sample 0 of an S-sample query from noise[:, 0] is bit for bit the chunk a
-    single-sample query gets from that noise, so spread-S4 executes what fixed-N would from the same state
-    (with the evaluation's fixed-size blocks too, where every (row, sample) pair is a row of the blocks)."""
+    """With FlowChunkPolicy, sample s of an S-sample query from noise[:, s] is the chunk a single-sample query
+    gets from that noise, so spread-S4 executes what fixed-N would from the same state. Bit for bit with the
+    evaluation's fixed-size blocks (every (row, sample) pair is a row of the blocks); without them the two
+    calls run 12 and 3 rows, and a float32 forward pass's rounding depends on its batch size on some CPUs
+    (measured: up to 6e-7 on an AMD EPYC VM), so there the chunks agree to float32 rounding only."""
     torch = pytest.importorskip("torch")
     from dvac.bench.policy import (
         FlowChunkPolicy,
@@ -164,8 +166,12 @@ def test_sample_zero_is_the_single_sample_chunk_of_the_same_noise(batch_block):
     many = policy.predict_chunk({"observation": obs, "noise": noise}, num_samples=4)
     for s in range(4):
         one = policy.predict_chunk({"observation": obs, "noise": noise[:, s]})
-        np.testing.assert_array_equal(many.samples[:, s], one.actions)
-        np.testing.assert_array_equal(many.sample_variances[:, s], one.variance)
+        if batch_block is None:
+            np.testing.assert_allclose(many.samples[:, s], one.actions, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(many.sample_variances[:, s], one.variance, rtol=1e-3, atol=1e-9)
+        else:
+            np.testing.assert_array_equal(many.samples[:, s], one.actions)
+            np.testing.assert_array_equal(many.sample_variances[:, s], one.variance)
     np.testing.assert_array_equal(many.actions, many.samples[:, 0])
     one = policy.predict_chunk({"observation": obs, "noise": noise[:, 0]})
     assert many.nfe == 4 * one.nfe == 16
