@@ -96,26 +96,23 @@ def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[...,
     def plain() -> None:
         plain_euler(velocity, noise, M, full)
 
-    def plain_again() -> None:
-        plain_euler(velocity, noise, M, full)
-
     def captured() -> None:
         rule.decide(dvac.sample(velocity, noise, M, tail=L).variance)
 
     for _ in range(max(10, repeats // 10)):  # warm-up; the rule's windows fill (steady state)
         plain()
         captured()
-    calls = (plain, plain_again, captured)
+    calls = (("plain", plain), ("again", plain), ("captured", captured))
     plain_s, diff_s, floor_s = [], [], []
     for r in range(repeats):  # rotate which call goes first, so drift hits all alike
         spent = {}
-        for fn in calls[r % 3:] + calls[:r % 3]:
+        for name, fn in calls[r % 3:] + calls[:r % 3]:
             t0 = time.perf_counter()
             fn()
-            spent[fn] = time.perf_counter() - t0
-        plain_s.append(spent[plain])
-        diff_s.append(spent[captured] - spent[plain])
-        floor_s.append(spent[plain_again] - spent[plain])
+            spent[name] = time.perf_counter() - t0
+        plain_s.append(spent["plain"])
+        diff_s.append(spent["captured"] - spent["plain"])
+        floor_s.append(spent["again"] - spent["plain"])
     med_plain, med_diff = float(np.median(plain_s)), float(np.median(diff_s))
     return {"plain": med_plain, "diff": med_diff, "ratio": (med_plain + med_diff) / med_plain,
             "floor": float(np.median(floor_s))}
