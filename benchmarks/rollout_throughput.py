@@ -33,9 +33,10 @@ from typing import Any
 import torch
 
 from dvac.bench.envs import evaluation_seeds
-from dvac.bench.evaluate import WorkUnit, episodes_path, run_unit
+from dvac.bench.evaluate import WorkUnit, run_unit
 from dvac.bench.policy import FlowPolicy, PolicyConfig, save_checkpoint
 from dvac.records import read_jsonl
+from dvac.rundir import UnitKey, episodes_path
 
 
 def _run(ckpt: Path, run_dir: Path, args: argparse.Namespace, num_envs: int, env_workers: int,
@@ -58,7 +59,7 @@ def _run(ckpt: Path, run_dir: Path, args: argparse.Namespace, num_envs: int, env
         prof.restore()
     wall = time.perf_counter() - t0 - prof.total["setup"]
     task = args.task if args.task.endswith("-v3") else args.task + "-v3"
-    recs = read_jsonl(episodes_path(run_dir, task, "clean", args.method))
+    recs = read_jsonl(episodes_path(run_dir, UnitKey(task, "clean", args.method)))
     return {"wall": wall, "setup": prof.total["setup"], "steps": sum(r["steps"] for r in recs),
             "policy": sum(r["inference_time_s"] for r in recs), "calls": sum(r["policy_calls"] for r in recs)}
 

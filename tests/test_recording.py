@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 import dvac
-from dvac.bench.analysis import EPISODES_DIR, FORMAT_VERSION, analyze, load_run
-from dvac.recording import TRACE_EPISODES_DIR, TRACE_FORMAT_VERSION, TraceRecorder
+from dvac.bench.analysis import analyze, load_run
+from dvac.recording import TraceRecorder
+from dvac.rundir import FORMAT_VERSION
 
 
 class ScriptedPolicy:
@@ -80,7 +81,7 @@ def test_every_call_is_written_and_read_back_exactly(tmp_path):
     # the recorded calls are exactly the sub-batches the policy saw (one latency per call, shared by its rows)
     assert sum(len(c) for c in policy.calls) == sum(ep.policy_calls for ep in episodes)
     meta = json.loads((tmp_path / "run.json").read_text())
-    assert meta["format_version"] == FORMAT_VERSION == TRACE_FORMAT_VERSION and EPISODES_DIR == TRACE_EPISODES_DIR
+    assert meta["format_version"] == FORMAT_VERSION and meta["kind"] == "trace"
     assert meta["policy_latency_s"] > 0 and meta["expected_units"] == []
     # replaying the recorded setting on its own traces reproduces every decision
     calls = sum(ep.policy_calls for ep in episodes)

@@ -14,7 +14,6 @@ import os
 import signal
 import sys
 import threading
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -225,131 +224,121 @@ class Report:
     """Policy latency in seconds for the latency-aware task time (0.1 s: a pi0-sized model)."""
 
 
-def _run(cmd: Any) -> int:
-    if isinstance(cmd, Collect):
-        from .bench.data import collect
-        from .bench.envs import resolve_task
-        from .bench.pipeline import check_writable
+def _collect(cmd: Collect) -> None:
+    from .bench.data import collect
+    from .bench.envs import resolve_task
+    from .bench.pipeline import check_writable
 
-        resolve_task(cmd.task)  # an unknown task fails before anything is written
-        out = cmd.out or Path("runs/data") / cmd.task
-        check_writable(out, "output directory")
-        collect(cmd.task, cmd.episodes, seed=cmd.seed, action_noise_std=cmd.noise, out_dir=out, overwrite=cmd.overwrite,
-                perturb_fraction=cmd.perturb_fraction)
-        print(f"[dvac] dataset: {out}")
-    elif isinstance(cmd, Train):
-        from .bench.data import concatenate_datasets, load_dataset
-        from .bench.pipeline import check_writable
-        from .bench.policy import PolicyConfig
-        from .bench.train import TRAIN_PRESETS, TrainConfig, train
-
-        if not cmd.data:
-            raise ValueError("data must name at least one dataset directory")
-        if cmd.preset not in TRAIN_PRESETS:
-            raise ValueError(f"preset must be one of {sorted(TRAIN_PRESETS)}, got preset={cmd.preset!r}")
-        overrides: dict[str, Any] = {"seed": cmd.seed}
-        if cmd.steps is not None:  # a shorter run gets a proportionally shorter warmup
-            overrides.update(steps=cmd.steps, warmup_steps=min(TRAIN_PRESETS[cmd.preset].warmup_steps, cmd.steps // 10))
-        if cmd.warmup_steps is not None:
-            overrides["warmup_steps"] = cmd.warmup_steps
-        train_config = TrainConfig.preset(cmd.preset, **overrides)  # bad numbers fail before any work
-        check_writable(cmd.out, "output directory")
-        loaded = [load_dataset(p) for p in cmd.data]
-        dataset = loaded[0] if len(loaded) == 1 else concatenate_datasets(loaded)
-        policy_config = PolicyConfig(obs_dim=dataset.observations.shape[1], action_dim=dataset.actions.shape[1],
-                                     chunk_size=cmd.chunk_size, num_tasks=len(dataset.tasks), num_steps=cmd.num_steps)
-        result = train(dataset, policy_config, train_config, cmd.out, overwrite=cmd.overwrite)
-        print(f"[dvac] checkpoint: {result.checkpoint_dir} (final loss {result.final_loss:.4f}, "
-              f"{result.wall_time_s:.0f} s, {result.samples_per_s:.0f} samples/s)")
-    elif isinstance(cmd, Eval):
-        from .bench.pipeline import (
-            check_writable,
-            evaluate_units,
-            plan_eval,
-            prepare_units,
-            write_run_manifest,
-        )
-        from .bench.presets import get_preset
-        from .bench.rundir import lock_run_dir
-        from .bench.runner import make_runner
-
-        started = time.time()
-        units, preset = plan_eval(  # every argument is checked here, before anything is written
-            cmd.run_dir, cmd.checkpoint, cmd.task, condition=cmd.condition,
-            methods=cmd.methods if cmd.methods is not None else get_preset("quick").methods,
-            episodes=cmd.episodes, max_episode_steps=cmd.max_episode_steps, num_envs=cmd.num_envs,
-            num_steps=cmd.num_steps, workers=cmd.workers, allow_task_mismatch=cmd.allow_task_mismatch,
-            latency_steps=cmd.latency_steps,
-        )
-        make_runner(cmd.workers, cmd.runner, ray_address=cmd.ray_address)  # bad --workers / --runner: fail now
-        check_writable(Path(cmd.run_dir))
-        with lock_run_dir(cmd.run_dir):
-            prepare_units(units, redo=cmd.redo)
-            write_run_manifest(Path(cmd.run_dir), preset, units)
-            evaluate_units(units, make_runner(cmd.workers, cmd.runner, ray_address=cmd.ray_address),
-                           progress=cmd.progress)
-            write_run_manifest(Path(cmd.run_dir), preset, units, wall_time_s=time.time() - started)
-            _finish(cmd.run_dir)
-    elif isinstance(cmd, Bench):
-        from .bench.pipeline import run_bench
-        from .bench.presets import get_preset
-        from .bench.runner import make_runner
-
-        make_runner(0, cmd.runner, ray_address=cmd.ray_address)  # bad --runner / --ray-address: fail before any work
-
-        if cmd.workers is not None:
-            make_runner(cmd.workers)  # a bad --workers fails before any work
-        preset = get_preset(cmd.preset).with_cases(cmd.tasks, cmd.conditions)  # unknown names: refused now
-        if cmd.methods is not None:
-            from .execution import parse_method
-
-            for method in cmd.methods:
-                parse_method(method)  # an unknown method fails before any work, naming the valid syntaxes
-        if cmd.train_steps is not None:
-            require_int("train_steps", cmd.train_steps, low=1)  # checked now, not after the data stage
-        preset = preset.with_overrides(episodes=cmd.episodes, latency_steps=cmd.latency_steps, demos_per_task=cmd.demos,
-                                       methods=None if cmd.methods is None else tuple(cmd.methods),
-                                       train=None if cmd.train_steps is None else {**preset.train,
-                                                                                   "steps": cmd.train_steps})
-        run_dir = cmd.run_dir or Path("runs") / preset.name
-        summary = run_bench(preset, run_dir, workers=cmd.workers, redo=cmd.redo, progress=cmd.progress,
-                            runner_factory=lambda n: make_runner(n, cmd.runner, ray_address=cmd.ray_address))
-        print(_table(summary))
-    elif isinstance(cmd, Analyze):
-        from .bench.analysis import analyze
-
-        analyze(cmd.run_dir)
-        print(f"[dvac] analysis: {cmd.run_dir / 'analysis.json'}")
-    elif isinstance(cmd, Calibrate):
-        from .bench.analysis import load_run
-        from .bench.analysis.calibrate import calibrate, format_curve
-        from .records import atomic_write_json
-
-        result = calibrate(load_run(cmd.trace_dir), target_exec_len=cmd.target_exec_len,
-                           target_replans=cmd.target_replans, mode=cmd.mode, methods=cmd.methods)
-        out = cmd.out or cmd.trace_dir / "dvac_config.json"
-        atomic_write_json(out, result.config.to_dict())
-        atomic_write_json(cmd.trace_dir / "calibration.json", result.to_dict())
-        print(format_curve(result))
-        print(f"[dvac] config: {out} (dvac.DVACConfig(**json.load(open(path))))")
-    elif isinstance(cmd, Report):
-        from .bench.report import build_report
-
-        paths = build_report(cmd.run_dir, latency_s=cmd.latency)
-        print(f"[dvac] report: {paths.html} and {paths.markdown}")
-    return 0
+    resolve_task(cmd.task)  # an unknown task fails before anything is written
+    out = cmd.out or Path("runs/data") / cmd.task
+    check_writable(out, "output directory")
+    collect(cmd.task, cmd.episodes, seed=cmd.seed, action_noise_std=cmd.noise, out_dir=out, overwrite=cmd.overwrite,
+            perturb_fraction=cmd.perturb_fraction)
+    print(f"[dvac] dataset: {out}")
 
 
-def _finish(run_dir: Path) -> None:
-    from .bench.analysis import load_run, summarize, write_summary
+def _train(cmd: Train) -> None:
+    from .bench.data import concatenate_datasets, load_dataset
+    from .bench.pipeline import check_writable
+    from .bench.policy import PolicyConfig
+    from .bench.train import TRAIN_PRESETS, TrainConfig, train
 
-    run = load_run(run_dir)
-    summary = summarize(run)
-    write_summary(run, summary=summary)
+    if not cmd.data:
+        raise ValueError("data must name at least one dataset directory")
+    if cmd.preset not in TRAIN_PRESETS:
+        raise ValueError(f"preset must be one of {sorted(TRAIN_PRESETS)}, got preset={cmd.preset!r}")
+    overrides: dict[str, Any] = {"seed": cmd.seed}
+    if cmd.steps is not None:  # a shorter run gets a proportionally shorter warmup
+        overrides.update(steps=cmd.steps, warmup_steps=min(TRAIN_PRESETS[cmd.preset].warmup_steps, cmd.steps // 10))
+    if cmd.warmup_steps is not None:
+        overrides["warmup_steps"] = cmd.warmup_steps
+    train_config = TrainConfig.preset(cmd.preset, **overrides)  # bad numbers fail before any work
+    check_writable(cmd.out, "output directory")
+    loaded = [load_dataset(p) for p in cmd.data]
+    dataset = loaded[0] if len(loaded) == 1 else concatenate_datasets(loaded)
+    policy_config = PolicyConfig(obs_dim=dataset.observations.shape[1], action_dim=dataset.actions.shape[1],
+                                 chunk_size=cmd.chunk_size, num_tasks=len(dataset.tasks), num_steps=cmd.num_steps)
+    result = train(dataset, policy_config, train_config, cmd.out, overwrite=cmd.overwrite)
+    print(f"[dvac] checkpoint: {result.checkpoint_dir} (final loss {result.final_loss:.4f}, "
+          f"{result.wall_time_s:.0f} s, {result.samples_per_s:.0f} samples/s)")
+
+
+def _eval(cmd: Eval) -> None:
+    from .bench.pipeline import run_eval
+    from .bench.presets import get_preset
+    from .bench.runner import make_runner
+
+    runner = make_runner(cmd.workers, cmd.runner, ray_address=cmd.ray_address)  # bad flags fail now
+    summary, notes = run_eval(
+        cmd.run_dir, cmd.checkpoint, cmd.task, runner=runner, redo=cmd.redo, progress=cmd.progress,
+        condition=cmd.condition, methods=cmd.methods if cmd.methods is not None else get_preset("quick").methods,
+        episodes=cmd.episodes, max_episode_steps=cmd.max_episode_steps, num_envs=cmd.num_envs,
+        num_steps=cmd.num_steps, workers=cmd.workers, allow_task_mismatch=cmd.allow_task_mismatch,
+        latency_steps=cmd.latency_steps,
+    )
     print(_table(summary))
-    for note in run.notes:
+    for note in notes:
         print(f"[dvac] note: {note}")
-    print(f"[dvac] summary: {run_dir / 'summary.json'}")
+
+
+def _bench(cmd: Bench) -> None:
+    from .bench.pipeline import run_bench
+    from .bench.presets import get_preset
+    from .bench.runner import make_runner
+
+    preset = get_preset(cmd.preset).with_cases(cmd.tasks, cmd.conditions)  # unknown names: refused now
+    if cmd.train_steps is not None:
+        require_int("train_steps", cmd.train_steps, low=1)  # checked now, not after the data stage
+    preset = preset.with_overrides(episodes=cmd.episodes, latency_steps=cmd.latency_steps, demos_per_task=cmd.demos,
+                                   methods=None if cmd.methods is None else tuple(cmd.methods),
+                                   train=None if cmd.train_steps is None else {**preset.train,
+                                                                               "steps": cmd.train_steps})
+    run_dir = cmd.run_dir or Path("runs") / preset.name
+    summary = run_bench(preset, run_dir, workers=cmd.workers, redo=cmd.redo, progress=cmd.progress,
+                        runner_factory=lambda n: make_runner(n, cmd.runner, ray_address=cmd.ray_address))
+    print(_table(summary))
+
+
+def _analyze(cmd: Analyze) -> None:
+    from .bench.analysis import analyze
+
+    analyze(cmd.run_dir)
+    print(f"[dvac] analysis: {cmd.run_dir / 'analysis.json'}")
+
+
+def _calibrate(cmd: Calibrate) -> None:
+    from .bench.analysis import load_run
+    from .bench.analysis.calibrate import calibrate, format_curve
+    from .records import atomic_write_json
+
+    out = cmd.out or cmd.trace_dir / "dvac_config.json"
+    if out.is_dir():
+        raise ValueError(f"out must be the path of a JSON file, got out={str(out)!r}, which is a directory")
+    result = calibrate(load_run(cmd.trace_dir), target_exec_len=cmd.target_exec_len,
+                       target_replans=cmd.target_replans, mode=cmd.mode, methods=cmd.methods)
+    atomic_write_json(out, result.config.to_dict())
+    atomic_write_json(cmd.trace_dir / "calibration.json", result.to_dict())
+    print(format_curve(result))
+    print(f"[dvac] config: {out} (dvac.DVACConfig(**json.load(open(path))))")
+
+
+def _report(cmd: Report) -> None:
+    from .bench.report import build_report
+
+    paths = build_report(cmd.run_dir, latency_s=cmd.latency)
+    print(f"[dvac] report: {paths.html} and {paths.markdown}")
+
+
+COMMANDS: dict[str, tuple[type, Any]] = {
+    "collect": (Collect, _collect), "train": (Train, _train), "eval": (Eval, _eval), "bench": (Bench, _bench),
+    "analyze": (Analyze, _analyze), "report": (Report, _report), "calibrate": (Calibrate, _calibrate),
+}
+"""Subcommand name -> (its arguments' dataclass, the function that runs it)."""
+
+
+def _run(cmd: Any) -> int:
+    next(run for kind, run in COMMANDS.values() if isinstance(cmd, kind))(cmd)
+    return 0
 
 
 def _table(summary: dict[str, Any]) -> str:
@@ -369,12 +358,8 @@ def main(argv: list[str] | None = None) -> int:
     if tyro is None:
         print("dvac: the command line needs the benchmark extra: pip install 'dvac[bench]'", file=sys.stderr)
         return 2
-    commands = {
-        "collect": Collect, "train": Train, "eval": Eval, "bench": Bench, "analyze": Analyze, "report": Report,
-        "calibrate": Calibrate,
-    }
     cmd = tyro.extras.subcommand_cli_from_dict(
-        commands, args=sys.argv[1:] if argv is None else argv, description=__doc__.split("\n\n")[0],
+        {name: kind for name, (kind, _) in COMMANDS.items()}, args=sys.argv[1:] if argv is None else argv, description=__doc__.split("\n\n")[0],
     )
     previous = _catch_sigterm()
     # Idle OpenMP threads sleep instead of spinning: with the default (active) policy a 2-thread torch

@@ -14,10 +14,10 @@ copy of the chunk, so it includes a GPU's work). At ``end_episode`` the episode 
 the benchmark's own episode schema (:func:`dvac.records.episode_record`, appended and fsynced by
 :func:`dvac.records.write_episodes`): a crash loses at most the episodes still in flight. The directory::
 
-    TRACE_DIR/run.json                                   format_version 1, what was recorded
+    TRACE_DIR/run.json                                   kind "trace": what was recorded
     TRACE_DIR/episodes/<task>__<condition>__<method>.jsonl   one finished episode per line
 
-is a run directory like a benchmark's, so ``dvac analyze`` / ``dvac calibrate`` / ``dvac report`` read it.
+is a run directory like a benchmark's (:mod:`dvac.rundir`), so ``dvac analyze`` / ``dvac calibrate`` / ``dvac report`` read it.
 Optional per-step labels: ``operating`` (the phase, 1 = OPERATING, as the benchmark labels it; without
 it the episode is written all-MOVING and flagged ``phase_labelled: false``) and any other ``labels``.
 NumPy and the standard library only.
@@ -25,7 +25,6 @@ NumPy and the standard library only.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
@@ -40,7 +39,6 @@ from ._validate import is_int, require_bool, require_float, require_int
 from .execution.base import ChunkExecutor, ChunkOutput, DecisionRecord
 from .execution.fixed import FixedHorizon
 from .records import (
-    atomic_write_json,
     episode_record,
     package_versions,
     read_jsonl,
@@ -48,20 +46,9 @@ from .records import (
     write_episodes,
 )
 from .rule import DVAC, DVACConfig
+from .rundir import UnitKey, check_name, episodes_path, read_plan, write_plan
 
-__all__ = ["TraceRecorder", "TRACE_FORMAT_VERSION", "TRACE_EPISODES_DIR"]
-
-TRACE_FORMAT_VERSION = 1
-"""The run-directory format written (``dvac.bench.analysis.FORMAT_VERSION``; a test keeps them equal)."""
-TRACE_EPISODES_DIR = "episodes"
-"""Sub-directory of the episode files (``dvac.bench.analysis.EPISODES_DIR``)."""
-
-
-def _name(param: str, value: Any) -> str:
-    if not isinstance(value, str) or not value or "__" in value or "/" in value or os.sep in value:
-        raise ValueError(f"{param} must be a non-empty string without '__' or '/' (it names a file), "
-                         f"got {param}={value!r}")
-    return value
+__all__ = ["TraceRecorder"]
 
 
 def _strategy(strategy: Any) -> dict[str, Any] | None:
@@ -149,16 +136,17 @@ class TraceRecorder:
             config: anything else worth keeping in ``run.json`` (policy name, checkpoint, ...).
         """
         self.trace_dir = Path(trace_dir)
-        self.task = _name("task", task)
-        self.condition = _name("condition", condition)
-        self.method = _name("method", method)
+        self.task = check_name("task", task)
+        self.condition = check_name("condition", condition)
+        self.method = check_name("method", method)
         self.strategy = _strategy(strategy)
         self.control_period_s = None if control_period_s is None else require_float(
             "control_period_s", control_period_s, positive=True)
         if config is not None and not isinstance(config, Mapping):
             raise ValueError(f"config must be a mapping or None, got config={config!r}")
         self.config = dict(config or {})
-        self.path = self.trace_dir / TRACE_EPISODES_DIR / f"{self.task}__{self.condition}__{self.method}.jsonl"
+        self.key = UnitKey(self.task, self.condition, self.method)
+        self.path = episodes_path(self.trace_dir, self.key)
         existing = read_jsonl(self.path)
         self.episodes_written = len(existing)
         self._next_seed = 1 + max((int(r.get("seed", -1)) for r in existing), default=-1)
@@ -345,22 +333,20 @@ class TraceRecorder:
     # ------------------------------------------------------------------------------------------ internals
     def _write_run_json(self) -> None:
         # Several recorders (units) may share a directory: each keeps its own entry under config["units"].
-        path = self.trace_dir / "run.json"
         try:
-            units = dict(json.loads(path.read_text(encoding="utf-8")).get("config", {}).get("units", {}))
+            units = dict(read_plan(self.trace_dir).config.get("units", {}))
         except (OSError, ValueError, AttributeError):
             units = {}
-        units[self.path.stem] = {"strategy": self.strategy, **self.config}
+        units[self.key.stem] = {"strategy": self.strategy, **self.config}
         latencies = [x for x in self._latencies if math.isfinite(x)]
-        atomic_write_json(path, {
-            "format_version": TRACE_FORMAT_VERSION,
-            "preset": "trace",
-            "config": {"source": "dvac.recording.TraceRecorder", "units": units},
-            "versions": package_versions(["dvac", "numpy"]),
-            "expected_units": [],  # a recording plans nothing: every episode file found is loaded
-            "policy_latency_s": float(np.mean(latencies)) if latencies else None,
-            "control_period_s": self.control_period_s,
-        })
+        write_plan(
+            self.trace_dir, kind="trace", preset="trace",
+            config={"source": "dvac.recording.TraceRecorder", "units": units},
+            versions=package_versions(["dvac", "numpy"]),
+            units=[],  # a recording plans nothing: every episode file found is loaded
+            policy_latency_s=float(np.mean(latencies)) if latencies else None,
+            control_period_s=self.control_period_s,
+        )
 
     def __repr__(self) -> str:
         return (f"TraceRecorder({str(self.trace_dir)!r}, unit={self.task}__{self.condition}__{self.method}, "

@@ -17,8 +17,9 @@ import numpy as np
 
 from dvac import DVAC
 from dvac._validate import require_int
-from dvac.bench.analysis import EPISODES_DIR, FORMAT_VERSION, ReplaySettings, UnitKey
+from dvac.bench.analysis import ReplaySettings
 from dvac.records import atomic_write_json, episode_record, trace_entry, write_episodes
+from dvac.rundir import EPISODES_DIR, FORMAT_VERSION, UnitKey, episodes_path
 
 __all__ = ["DEFAULT_SYNTHETIC_METHODS", "PEER_SYNTHETIC_METHODS", "write_synthetic_run"]
 
@@ -145,7 +146,7 @@ def write_synthetic_run(
                         trace=[trace_entry(step=s, n_exec=n, tau=tau, v_total=float(v.sum()), variance=v)
                                for s, n, tau, v in calls],
                     ))
-                path = run_dir / EPISODES_DIR / UnitKey(task, condition, method).filename
+                path = episodes_path(run_dir, UnitKey(task, condition, method))
                 path.unlink(missing_ok=True)  # write_episodes appends: start the unit's file afresh
                 write_episodes(path, records)
     atomic_write_json(run_dir / "run.json", {

@@ -16,6 +16,7 @@ from dvac.bench import analysis as A
 from dvac.bench.analysis.phase_stats import _segments
 from dvac.bench.stats import mcnemar_exact, point_biserial, wilson_interval
 from dvac.records import to_jsonable
+from dvac.rundir import UnitKey, write_summary
 
 H = 4  # chunk size of the hand-made runs
 
@@ -56,7 +57,7 @@ def _write_run(root: Path, units: dict[tuple[str, str, str], list[dict[str, Any]
         expected.append({"task": key[0], "condition": key[1], "method": key[2], "seeds": seeds})
         if records is not None:
             text = "".join(json.dumps(r) + "\n" for r in records)
-            (root / "episodes" / A.UnitKey(*key).filename).write_text(text)
+            (root / "episodes" / UnitKey(*key).filename).write_text(text)
     run_json = {"format_version": 1, "preset": "tiny", "config": {"episodes": 3}, "versions": {"dvac": "test"},
                 "expected_units": expected, "policy_latency_s": 0.05, "control_period_s": 0.01, **meta}
     (root / "run.json").write_text(json.dumps(run_json))
@@ -110,7 +111,7 @@ def test_summary_numbers_by_hand(tiny_run: Path) -> None:
     assert dv["replans_mean"] == pytest.approx(2.0)
     assert dv["exec_len_mean"] == pytest.approx((3 + 2 + 1 + 4 + 4 + 4) / 6)
     assert dv["task_time_s_mean"] == pytest.approx(((6 + 4 + 8) * 0.01 + 6 * 0.05) / 3)
-    assert set(base) == {"task", "condition", "method", "kind", "episodes", "success_rate", "success_ci95",
+    assert set(base) == {"task", "condition", "method", "train_seed", "kind", "episodes", "success_rate", "success_ci95",
                          "replans_mean", "steps_mean", "nfe_mean", "calls_per_100_steps", "exec_len_mean",
                          "task_time_s_mean", "frontier_cost_axis", "frontier_gap", "frontier_gap_ci95",
                          "frontier_success_at_cost", "frontier_position", "frontier_extrapolated",
@@ -149,7 +150,7 @@ def test_paired_matches_on_seed_not_position(tmp_path: Path) -> None:
 
 def test_write_summary_is_strict_json(tiny_run: Path) -> None:
     run = A.load_run(tiny_run)
-    path = A.write_summary(run)
+    path = write_summary(run.run_dir, A.summarize(run))
     assert path == tiny_run / "summary.json"
     text = path.read_text()
     assert "NaN" not in text
@@ -182,7 +183,7 @@ def test_incomplete_run_loads_what_is_there(tmp_path: Path) -> None:
     path = run_dir / "episodes" / "task-a__clean__fixed-8.jsonl"
     path.write_text(path.read_text() + '{"task": "task-a", "condit')
     run = A.load_run(run_dir)
-    assert [ep.seed for ep in run.episodes[A.UnitKey("task-a", "clean", "fixed-8")]] == [1, 2]
+    assert [ep.seed for ep in run.episodes[UnitKey("task-a", "clean", "fixed-8")]] == [1, 2]
     missing = {m["method"]: m for m in run.missing}
     assert missing["fixed-8"]["reason"] == "incomplete" and missing["fixed-8"]["missing_seeds"] == [3, 4]
     assert missing["dvac-alpha2"]["reason"] == "no episode file" and missing["dvac-alpha2"]["found"] == 0
@@ -247,7 +248,7 @@ def test_duplicate_seed_keeps_last(tmp_path: Path) -> None:
     first = _record("fixed-8", FIXED8, 1, success=False, steps=8, exec_lengths=[8])
     again = _record("fixed-8", FIXED8, 1, success=True, steps=8, exec_lengths=[8])
     run = A.load_run(_write_run(tmp_path / "r", {("task-a", "clean", "fixed-8"): [first, again]}))
-    (ep,) = run.episodes[A.UnitKey("task-a", "clean", "fixed-8")]
+    (ep,) = run.episodes[UnitKey("task-a", "clean", "fixed-8")]
     assert ep.success is True
     assert run.notes == ("task-a__clean__fixed-8.jsonl: seed 1 appears more than once; kept the last",)
 

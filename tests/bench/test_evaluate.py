@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from dvac.bench.evaluate import WorkUnit, episodes_path, run_unit
+from dvac.bench.evaluate import WorkUnit, run_unit
 from dvac.records import append_jsonl, read_jsonl, repair_jsonl
+from dvac.rundir import UnitKey, episodes_path
 
 
 def test_jsonl_torn_line_is_repaired(tmp_path):
@@ -49,7 +50,7 @@ def test_unit_records_and_resumes(tmp_path, tiny_checkpoint):
     seeds = [1_000_000 + i for i in range(5)]
     full = run_unit(_unit(tmp_path / "a", tiny_checkpoint, "dvac-alpha2-L3", seeds))
     assert full.episodes_done == 5
-    recs = read_jsonl(episodes_path(tmp_path / "a", "reach-v3", "clean", "dvac-alpha2-L3"))
+    recs = read_jsonl(episodes_path(tmp_path / "a", UnitKey("reach-v3", "clean", "dvac-alpha2-L3")))
     assert sorted(r["seed"] for r in recs) == seeds
     r = recs[0]
     assert r["steps"] == len(r["operating"]) == 20 and sum(r["exec_lengths"]) >= r["steps"]
@@ -57,7 +58,7 @@ def test_unit_records_and_resumes(tmp_path, tiny_checkpoint):
     assert all(len(t["variance"]) == 8 and t["tau"] > 0 for t in r["trace"])
 
     # Interrupted run: only 2 episodes made it to disk (plus a torn line), then the unit runs again.
-    path_b = episodes_path(tmp_path / "b", "reach-v3", "clean", "dvac-alpha2-L3")
+    path_b = episodes_path(tmp_path / "b", UnitKey("reach-v3", "clean", "dvac-alpha2-L3"))
     run_unit(_unit(tmp_path / "b", tiny_checkpoint, "dvac-alpha2-L3", seeds[:2]))
     with open(path_b, "a") as f:
         f.write('{"seed": 1000002, "tr')
@@ -72,8 +73,8 @@ def test_outcomes_do_not_depend_on_batching(tmp_path, tiny_checkpoint):
     seeds = [1_000_000 + i for i in range(3)]
     run_unit(_unit(tmp_path / "b1", tiny_checkpoint, "fixed-4", seeds, num_envs=1))
     run_unit(_unit(tmp_path / "b3", tiny_checkpoint, "fixed-4", seeds, num_envs=3))
-    a = read_jsonl(episodes_path(tmp_path / "b1", "reach-v3", "clean", "fixed-4"))
-    b = read_jsonl(episodes_path(tmp_path / "b3", "reach-v3", "clean", "fixed-4"))
+    a = read_jsonl(episodes_path(tmp_path / "b1", UnitKey("reach-v3", "clean", "fixed-4")))
+    b = read_jsonl(episodes_path(tmp_path / "b3", UnitKey("reach-v3", "clean", "fixed-4")))
     key = lambda rs: sorted(_strip_timing(rs), key=lambda x: x["seed"])  # noqa: E731
     assert key(a) == key(b)
     assert all(r["exec_lengths"] == [4] * 5 for r in a)

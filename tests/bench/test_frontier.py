@@ -26,6 +26,7 @@ from dvac.bench.analysis.frontier import (
     resample_weights,
 )
 from dvac.bench.stats import holm_adjust, mcnemar_exact
+from dvac.rundir import UnitKey
 
 # A fixed-horizon curve where fixed-1 is dominated: it costs the most and scores below fixed-2.
 COSTS = [100.0, 50.0, 25.0, 12.5]  # fixed-1, fixed-2, fixed-4, fixed-8
@@ -282,7 +283,7 @@ def test_summary_carries_frontier_and_null_gaps(peer_run: Path) -> None:
         assert row["frontier_success_at_cost"] == pytest.approx(row["success_rate"] - row["frontier_gap"])
         assert row["replans_mean"] == pytest.approx(entry["calls"])
         assert row["exec_len_mean"] == pytest.approx(entry["n_exec"])
-        eps = run.episodes[A.UnitKey(row["task"], row["condition"], row["method"])]
+        eps = run.episodes[UnitKey(row["task"], row["condition"], row["method"])]
         assert row["calls_per_100_steps"] == pytest.approx(100 * sum(e.policy_calls for e in eps)
                                                            / sum(e.steps for e in eps))
         if row["kind"] == "random":

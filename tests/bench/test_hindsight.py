@@ -221,14 +221,15 @@ def checkpoint_with_weak(tmp_path_factory):
 
 
 def _records(run_dir, checkpoint, method, seeds, steps=40):
-    from dvac.bench.evaluate import WorkUnit, episodes_path, run_unit
+    from dvac.bench.evaluate import WorkUnit, run_unit
     from dvac.records import read_jsonl
+    from dvac.rundir import UnitKey, episodes_path
 
     unit = WorkUnit(run_dir=str(run_dir), checkpoint=str(checkpoint), task="reach-v3", condition="clean",
                     method=method, seeds=tuple(seeds), env={"max_episode_steps": steps},
                     eval={"num_envs": 2, "num_steps": 3, "tail": 2})
     run_unit(unit)
-    return sorted(read_jsonl(episodes_path(run_dir, "reach-v3", "clean", method)), key=lambda r: r["seed"])
+    return sorted(read_jsonl(episodes_path(run_dir, UnitKey("reach-v3", "clean", method))), key=lambda r: r["seed"])
 
 
 def _trajectory(record):

@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dvac.bench.evaluate import WorkUnit, _noise_for, _rollout_noise, episodes_path, run_unit
+from dvac.bench.evaluate import WorkUnit, _noise_for, _rollout_noise, run_unit
 from dvac.bench.presets import DENSE_FIXED, PEER_METHODS, SAMPLING_PEER_METHODS, get_preset
 from dvac.execution import families, parse_method
 from dvac.records import read_jsonl
+from dvac.rundir import UnitKey, episodes_path
 
 NUM_STEPS = 6
 
@@ -60,7 +61,7 @@ def _check_costs(rec, method):
 def test_every_peer_runs_and_accounts_its_cost(tmp_path, checkpoint16, method):
     result = run_unit(_unit(tmp_path, checkpoint16, method, [1_000_000, 1_000_001]))
     assert result.episodes_done == 2
-    for rec in read_jsonl(episodes_path(tmp_path, "reach-v3", "clean", parse_method(method).name)):
+    for rec in read_jsonl(episodes_path(tmp_path, UnitKey("reach-v3", "clean", parse_method(method).name))):
         assert rec["strategy"] == parse_method(method).strategy(16) and rec["latency_steps"] == 0
         _check_costs(rec, method)
 
@@ -69,7 +70,7 @@ def test_every_peer_runs_and_accounts_its_cost(tmp_path, checkpoint16, method):
                                     "dvac-z2"])
 def test_latency_in_the_rollout(tmp_path, checkpoint16, method):
     run_unit(_unit(tmp_path, checkpoint16, method, [1_000_000], latency=2))
-    (rec,) = read_jsonl(episodes_path(tmp_path, "reach-v3", "clean", parse_method(method).name))
+    (rec,) = read_jsonl(episodes_path(tmp_path, UnitKey("reach-v3", "clean", parse_method(method).name)))
     assert rec["latency_steps"] == 2
     _check_costs(rec, method)
     later = [e for e in rec["trace"] if e.get("adopted", True)][1:]
@@ -83,7 +84,7 @@ def test_outcomes_do_not_depend_on_batching(tmp_path, checkpoint16, method):
     got = []
     for num_envs in (1, 3):
         run_unit(_unit(tmp_path / f"b{num_envs}", checkpoint16, method, seeds, num_envs=num_envs, latency=1, steps=18))
-        recs = read_jsonl(episodes_path(tmp_path / f"b{num_envs}", "reach-v3", "clean", parse_method(method).name))
+        recs = read_jsonl(episodes_path(tmp_path / f"b{num_envs}", UnitKey("reach-v3", "clean", parse_method(method).name)))
         got.append(sorted(strip(recs), key=lambda r: r["seed"]))
     assert got[0] == got[1]
 

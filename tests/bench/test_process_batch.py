@@ -17,8 +17,9 @@ torch = pytest.importorskip("torch")
 
 from dvac.bench.envs import EnvConfig, SeededEnvBatch  # noqa: E402
 from dvac.bench.envs.process_batch import ProcessEnvBatch, make_env_batch  # noqa: E402
-from dvac.bench.evaluate import EvalConfig, WorkUnit, episodes_path, run_unit  # noqa: E402
+from dvac.bench.evaluate import EvalConfig, WorkUnit, run_unit  # noqa: E402
 from dvac.records import read_jsonl  # noqa: E402
+from dvac.rundir import UnitKey, episodes_path  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -32,7 +33,7 @@ def checkpoint(tmp_path_factory):
 
 
 def _records(run_dir, condition, method):
-    recs = read_jsonl(episodes_path(run_dir, "reach-v3", condition, method))
+    recs = read_jsonl(episodes_path(run_dir, UnitKey("reach-v3", condition, method)))
     # Wall times differ from run to run; the fingerprint names the settings, env_workers among them.
     return sorted(({k: v for k, v in r.items() if not k.endswith("time_s") and k != "fingerprint"} for r in recs),
                   key=lambda r: r["seed"])

@@ -89,7 +89,7 @@ def test_killing_the_parent_kills_its_workers_and_a_rerun_is_exact(checkpoint, t
 
 
 def test_a_second_process_in_the_same_run_dir_is_refused(checkpoint, tmp_path, capsys):
-    from dvac.bench.rundir import lock_run_dir
+    from dvac.rundir import lock_run_dir
 
     run_dir = tmp_path / "run"
     with lock_run_dir(run_dir):  # another dvac holds it (flock: per open file, so this process counts too)

@@ -9,6 +9,7 @@ import pytest
 
 from dvac.cli import main
 from dvac.records import read_jsonl
+from dvac.rundir import UnitKey, episodes_path
 
 pytest.importorskip("metaworld")
 pytest.importorskip("torch")
@@ -40,7 +41,7 @@ def _one_line(err: str) -> str:
 
 
 def test_records_carry_their_fingerprint(tmp_path, checkpoints):
-    from dvac.bench.rundir import weights_sha256
+    from dvac.bench.fingerprint import weights_sha256
 
     assert main(_eval(checkpoints[0], tmp_path / "r")) == 0
     records = read_jsonl(tmp_path / "r" / "episodes" / FILE)
@@ -76,7 +77,7 @@ def test_a_resume_with_other_settings_is_refused(tmp_path, checkpoints, capsys, 
     assert main([*args, "--redo"]) == 0
     records = read_jsonl(run_dir / "episodes" / FILE)
     assert sorted(r["seed"] for r in records) == [1_000_000, 1_000_001]
-    from dvac.bench.rundir import weights_sha256
+    from dvac.bench.fingerprint import weights_sha256
 
     used = checkpoints[1] if change == "checkpoint" else checkpoints[0]
     for r in records:
@@ -99,9 +100,9 @@ def test_records_without_a_fingerprint_are_not_reused(tmp_path, checkpoints, cap
 
 def test_run_unit_refuses_stale_records_itself(tmp_path, checkpoints):
     """The workers check too: a unit run through the Python API never mixes episodes."""
-    from dvac.bench.evaluate import WorkUnit, episodes_path, run_unit
+    from dvac.bench.evaluate import WorkUnit, run_unit
+    from dvac.bench.fingerprint import StaleEpisodesError
     from dvac.bench.pipeline import prepare_units
-    from dvac.bench.rundir import StaleEpisodesError
 
     unit = WorkUnit(run_dir=str(tmp_path), checkpoint=str(checkpoints[0]), task="reach-v3", condition="clean",
                     method="fixed-2", seeds=(1_000_000,), env={"max_episode_steps": 8},
@@ -113,12 +114,12 @@ def test_run_unit_refuses_stale_records_itself(tmp_path, checkpoints):
     with pytest.raises(StaleEpisodesError, match="different weights_sha256"):
         prepare_units([other])
     prepare_units([other], redo=True)  # what `dvac bench --redo` and `dvac eval --redo` do before running
-    assert not episodes_path(tmp_path, "reach-v3", "clean", "fixed-2").exists()
+    assert not episodes_path(tmp_path, UnitKey("reach-v3", "clean", "fixed-2")).exists()
     assert run_unit(other).episodes_done == 2
 
 
 def test_check_recorded_names_the_first_differing_field(tmp_path):
-    from dvac.bench.rundir import StaleEpisodesError, check_recorded
+    from dvac.bench.fingerprint import StaleEpisodesError, check_recorded
 
     fingerprint = {"weights_sha256": "ab" * 32, "eval": {"num_steps": 10, "tail": 5}}
     check_recorded(tmp_path / "f.jsonl", [{"fingerprint": fingerprint}], fingerprint)  # equal: no error

@@ -18,13 +18,14 @@ from pathlib import Path
 import pytest
 
 from dvac.records import read_jsonl
+from dvac.rundir import UnitKey, episodes_path
 
 pytest.importorskip("metaworld")
 torch = pytest.importorskip("torch")
 ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'dvac[ray]')")
 
-from dvac.bench.evaluate import WorkUnit, episodes_path, run_unit  # noqa: E402
-from dvac.bench.pipeline import evaluate_units, write_eval_manifest  # noqa: E402
+from dvac.bench.evaluate import WorkUnit, run_unit  # noqa: E402
+from dvac.bench.pipeline import evaluate_units, plan_eval, write_run_manifest  # noqa: E402
 from dvac.bench.ray_runner import RayRunner  # noqa: E402
 from dvac.bench.runner import SerialRunner  # noqa: E402
 
@@ -66,8 +67,9 @@ def reference(checkpoint, tmp_path_factory):
 
 
 def _units(run_dir: Path, checkpoint: Path, methods, episodes: int, *, steps: int = 10, num_envs: int = 4):
-    units, _ = write_eval_manifest(run_dir, checkpoint, "reach", methods=methods, episodes=episodes,
-                                   max_episode_steps=steps, num_envs=num_envs, num_steps=4, workers=2)
+    units, preset = plan_eval(run_dir, checkpoint, "reach", methods=methods, episodes=episodes,
+                              max_episode_steps=steps, num_envs=num_envs, num_steps=4, workers=2)
+    write_run_manifest(Path(run_dir), "eval", preset, units)
     return units
 
 
@@ -182,7 +184,7 @@ def test_a_failing_unit_is_named_and_the_others_finish(ray_cluster, checkpoint, 
                       "checkpoint": str(tmp_path / "no-such-checkpoint")})
     with pytest.raises(RuntimeError, match=r"(?s)1 work unit\(s\) failed.*reach-v3__clean__fixed-1.*no-such-checkpoint"):
         list(RayRunner().run(run_unit, [bad, good]))
-    assert len(read_jsonl(episodes_path(tmp_path, "reach-v3", "clean", "fixed-4"))) == 4
+    assert len(read_jsonl(episodes_path(tmp_path, UnitKey("reach-v3", "clean", "fixed-4")))) == 4
 
 
 def test_load_1000_episodes_each_exactly_once_on_disk_and_in_summary(ray_cluster, checkpoint, tmp_path):

@@ -21,9 +21,10 @@ from dvac.bench.analysis.reaction import (
     summarize_reaction,
     variance_response,
 )
-from dvac.bench.analysis.run import Episode, UnitKey
+from dvac.bench.analysis.run import Episode
 from dvac.bench.report.reaction_blocks import reaction_blocks
 from dvac.records import atomic_write_json, episode_record, trace_entry, write_episodes
+from dvac.rundir import UnitKey
 
 H = 16
 

@@ -15,8 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dvac.bench.evaluate import WorkUnit, episodes_path, run_unit
+from dvac.bench.evaluate import WorkUnit, run_unit
 from dvac.records import read_jsonl
+from dvac.rundir import UnitKey, episodes_path
 
 pytest.importorskip("metaworld")
 torch = pytest.importorskip("torch")
@@ -64,7 +65,7 @@ def test_episodes_do_not_depend_on_num_envs(checkpoint, tmp_path):
                         condition="clean", method=METHODS[1], seeds=seeds, env={"max_episode_steps": 24},
                         eval={"num_envs": num_envs, "num_steps": 10, "tail": 5})
         run_unit(unit)
-        files[num_envs] = episodes_path(unit.run_dir, "reach-v3", "clean", METHODS[1])
+        files[num_envs] = episodes_path(unit.run_dir, UnitKey("reach-v3", "clean", METHODS[1]))
     one, three = lines_by_seed(files[1]), lines_by_seed(files[3])
     assert one == three  # traces (every V(k), tau) and outcomes bitwise, whoever shared the batch
     assert len({n for r in read_jsonl(files[1]) for n in r["exec_lengths"]}) > 1  # the rule varied N_exec
@@ -82,5 +83,5 @@ def test_a_resume_in_other_batches_is_bitwise_the_uninterrupted_run(checkpoint, 
     run_unit(unit(tmp_path / "reference", seeds))
     run_unit(unit(tmp_path / "resumed", seeds[1::3]))  # what an interrupted run had finished: 2 seeds
     assert run_unit(unit(tmp_path / "resumed", seeds)).episodes_done == 3
-    path = lambda root: episodes_path(root, "reach-v3", "clean", METHODS[1])  # noqa: E731
+    path = lambda root: episodes_path(root, UnitKey("reach-v3", "clean", METHODS[1]))  # noqa: E731
     assert lines_by_seed(path(tmp_path / "resumed")) == lines_by_seed(path(tmp_path / "reference"))

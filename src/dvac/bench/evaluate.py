@@ -5,7 +5,7 @@ core's batched executors (the policy runs only for the environments that need a 
 JSON line per finished episode to ``RUN_DIR/episodes/<task>__<condition>__<method>.jsonl`` (fsynced, see
 :mod:`dvac.records`). A unit that is run again skips the seeds already recorded, so an interrupted
 evaluation resumes with no episode lost or counted twice; it reuses them only when their ``fingerprint``
-(what produced them, see :mod:`dvac.bench.rundir`) equals its own, and refuses otherwise.
+(what produced them, see :mod:`dvac.bench.fingerprint`) equals its own, and refuses otherwise.
 
 Determinism: the flow noise of every policy call is drawn from ``(layout seed, control step)`` of its own
 environment, and the network always runs on blocks of :data:`POLICY_BATCH_BLOCK` rows, so an episode's
@@ -31,14 +31,14 @@ import numpy as np
 import dvac
 from dvac.execution import MethodSpec, parse_method
 from dvac.records import episode_record, read_jsonl, trace_entry, write_episodes
+from dvac.rundir import UnitKey, episodes_path
 
-from .rundir import check_recorded, checkpoint_document, episode_fingerprint, weights_sha256
+from .fingerprint import check_recorded, checkpoint_document, episode_fingerprint, weights_sha256
 
 __all__ = [
     "EvalConfig",
     "WorkUnit",
     "UnitResult",
-    "episodes_path",
     "run_unit",
     "unit_fingerprint",
     "POLICY_BATCH_BLOCK",
@@ -99,8 +99,20 @@ class WorkUnit:
     """Training seed of the checkpoint (runs with several training seeds keep one file per seed)."""
 
     @property
+    def unit_key(self) -> UnitKey:
+        """The unit's key in canonical names (the task resolved, the method as the registry prints it)."""
+        from .envs.config import resolve_task
+
+        return UnitKey(resolve_task(self.task), self.condition, parse_method(self.method).name, self.train_seed)
+
+    @property
     def key(self) -> str:
-        return episodes_path("", self.task, self.condition, self.method, self.train_seed).stem
+        return self.unit_key.stem
+
+    @property
+    def path(self) -> Path:
+        """The unit's episode file."""
+        return episodes_path(self.run_dir, self.unit_key)
 
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -118,14 +130,6 @@ class UnitResult:
     """Successes among all recorded episodes of the unit."""
     policy_calls: int
     inference_time_s: float
-
-
-def episodes_path(
-    run_dir: str | Path, task: str, condition: str, method: str, train_seed: int = 0
-) -> Path:
-    """``RUN_DIR/episodes/<task>__<condition>__<method>[__s<train_seed>].jsonl`` (no suffix for seed 0)."""
-    suffix = f"__s{train_seed}" if train_seed else ""
-    return Path(run_dir) / "episodes" / f"{task}__{condition}__{method}{suffix}.jsonl"
 
 
 def _noise_for(seed: int, step: int, shape: tuple[int, int], sample: int = 0) -> np.ndarray:
@@ -180,9 +184,7 @@ def run_unit(
     method = parse_method(unit.method)
     unit = _seeds_for(method, unit)  # oracle-hindsight-k<K>: the first K seeds only (it is expensive)
     env_config = EnvConfig(task=unit.task, condition=unit.condition, **unit.env)
-    path = episodes_path(
-        unit.run_dir, env_config.task, unit.condition, method.name, unit.train_seed
-    )
+    path = unit.path
     # Reuse only episodes made by exactly this unit's checkpoint, settings and versions.
     fingerprint = unit_fingerprint(unit)
     recorded = read_jsonl(path)
@@ -336,7 +338,7 @@ environments replanned with it, nor on ``num_envs``, the number of workers or a 
 
 
 def unit_fingerprint(unit: WorkUnit) -> dict[str, Any]:
-    """What produces a unit's episodes, stored with each of them (see :mod:`dvac.bench.rundir`).
+    """What produces a unit's episodes, stored with each of them (see :mod:`dvac.bench.fingerprint`).
 
     Reads the checkpoint's config and hashes its weights (no torch). BATCHING_FIELDS are left out: batching
     does not change an episode's numbers. Raises ValueError when the method cannot run with the

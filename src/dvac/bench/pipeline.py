@@ -1,23 +1,23 @@
 """The embedded benchmark end to end: demonstrations -> a trained flow policy -> evaluation -> report.
 
-``run_bench(preset, run_dir)`` runs every stage, reusing finished ones (a dataset, a checkpoint, recorded
-episodes) unless told to redo them, so an interrupted ``dvac bench`` resumes where it stopped.
+The one place evaluation is orchestrated, for ``dvac bench`` (:func:`run_bench`) and ``dvac eval``
+(:func:`run_eval`)::
 
-Run directory::
+    check everything (cases, methods, chunk size, latency, checkpoint, run kind)   nothing written yet
+    -> data/<task>/ (collect) -> checkpoints/<name>/ (train)                       bench only, reused
+    -> plan the units -> refuse stale episodes -> run.json (the plan)              dvac.rundir
+    -> the runner runs each unit: episodes/<unit>.jsonl, one line per episode     evaluate.run_unit
+    -> run.json (timings) -> summary.json (+ report.md, report.html)              analysis, report
 
-    RUN_DIR/
-      .lock                           held (flock) by the one process evaluating into the run
-      run.json                        preset, config, versions, expected units (written first)
-      data/<task>/                    demonstrations (Parquet + meta.json)
-      checkpoints/<name>/             safetensors + config.json per trained policy
-      episodes/<task>__<condition>__<method>.jsonl    one line per finished episode, fingerprinted
-      summary.json, report.md, report.html, figures/
+Every stage reuses what is finished (a dataset, a checkpoint, recorded episodes) unless told to redo it,
+so an interrupted run resumes where it stopped. The directory's layout is :mod:`dvac.rundir`'s.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import os
 import platform
 import sys
@@ -26,13 +26,14 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from dvac.execution import parse_method
-from dvac.records import atomic_write_json, package_versions, read_jsonl
+from dvac.execution import MethodSpec, parse_method
+from dvac.records import package_versions, read_jsonl
+from dvac.rundir import PlannedUnit, check_kind, lock_run_dir, write_plan, write_summary
 
-from .evaluate import EvalConfig, WorkUnit, episodes_path, run_unit
+from .evaluate import EvalConfig, WorkUnit, run_unit
+from .fingerprint import check_recorded, checkpoint_document
 from .presets import PRESETS, BenchPreset, get_preset
 from .progress import EpisodeProgress
-from .rundir import check_recorded, checkpoint_document, lock_run_dir
 from .runner import Runner, make_runner
 
 __all__ = [
@@ -40,15 +41,14 @@ __all__ = [
     "PRESETS",
     "get_preset",
     "run_bench",
+    "run_eval",
     "plan_eval",
+    "check_methods",
     "check_writable",
     "prepare_units",
-    "write_eval_manifest",
+    "finish_run",
     "run_versions",
-    "RUN_FORMAT_VERSION",
 ]
-
-RUN_FORMAT_VERSION = 1
 
 
 def run_versions() -> dict[str, str]:
@@ -64,15 +64,17 @@ def check_writable(directory: str | os.PathLike, what: str = "run directory") ->
     try:
         directory.mkdir(parents=True, exist_ok=True)
         probe = directory / f".write-probe-{os.getpid()}"
-        probe.write_text("ok")
-        probe.unlink()
+        try:
+            probe.write_text("ok")
+        finally:  # a full disk fails the write after creating the file: leave nothing behind
+            probe.unlink(missing_ok=True)
     except OSError as err:
         blocker = next((p for p in (directory, *directory.parents) if p.exists() and not p.is_dir()), None)
         reason = f"{str(blocker)!r} is a file, not a directory" if blocker is not None else err.strerror or err
         raise ValueError(f"{what} {str(directory)!r} is not writable: {reason}") from err
 
 
-def _checkpoint_name(preset: BenchPreset, task: str | None, seed: int) -> str:
+def _checkpoint_name(task: str | None, seed: int) -> str:
     return f"{'multitask' if task is None else task}-s{seed}"
 
 
@@ -128,7 +130,7 @@ def train_policies(
     parallel = runner is not None and len(groups) * len(preset.train_seeds) > 1
     for group_task, tasks in groups:
         for seed in preset.train_seeds:
-            name = _checkpoint_name(preset, group_task, seed)
+            name = _checkpoint_name(group_task, seed)
             path = run_dir / "checkpoints" / name
             jobs.append((TrainJob(name=name, datasets=tuple(str(datasets[t]) for t in tasks), out_dir=str(path),
                                   num_steps=preset.num_steps, policy=dict(preset.policy),
@@ -151,12 +153,52 @@ def train_policies(
     return checkpoints
 
 
+def check_methods(methods: Sequence[str], *, chunk_size: int, num_steps: int, latency_steps: int) -> list[MethodSpec]:
+    """Every method parsed and checked against the policy's H, M and the latency d, before any work.
+
+    Raises one ValueError naming every method that cannot run (and why), so a run is never refused half-way
+    through; a latency that excludes some methods says which, so they can be dropped with ``--methods``.
+    """
+    if not methods:
+        raise ValueError("methods must name at least one strategy (e.g. fixed-8 dvac-alpha2), got none")
+    specs = [parse_method(m) for m in methods]
+    problems = []
+    for spec in specs:
+        tail = spec.variance_tail
+        try:
+            spec.check_chunk_size(chunk_size)
+            if tail is not None and not 2 <= tail <= num_steps:
+                raise ValueError(f"its tail L={tail} needs 2 <= L <= num_steps={num_steps}")
+            spec.check_latency(chunk_size, latency_steps)
+        except ValueError as err:
+            problems.append(f"{spec.name} ({err})")
+    if problems:
+        where = f"chunk size H={chunk_size}, num_steps={num_steps}" + (
+            f", latency_steps={latency_steps}" if latency_steps else "")
+        raise ValueError(f"{len(problems)} method(s) cannot run with {where}: " + "; ".join(problems)
+                         + "; drop them from --methods" + (" or lower --latency-steps" if latency_steps else ""))
+    return specs
+
+
+def _check_preset(preset: BenchPreset) -> None:
+    """Every check of a benchmark run that needs no data or checkpoint: cases, methods, H, M and latency."""
+    from .envs import EnvConfig
+    from .policy.config import PolicyConfig
+
+    for task, condition in preset.cases:
+        EnvConfig(task=task, condition=condition, max_episode_steps=preset.max_episode_steps)
+    chunk_size = int(preset.policy.get("chunk_size", PolicyConfig.chunk_size))
+    check_methods(preset.methods, chunk_size=chunk_size, num_steps=preset.num_steps,
+                  latency_steps=preset.latency_steps)
+
+
 def evaluation_units(
     preset: BenchPreset, run_dir: Path, checkpoints: dict[tuple[str, int], Path]
 ) -> list[WorkUnit]:
+    """The preset's units, each with the seeds its method runs (a method may cap them, e.g. the hindsight
+    oracle's first K), so the plan says exactly what will be run."""
     from .envs import evaluation_seeds
 
-    _check_cases(preset)
     seeds = tuple(evaluation_seeds(preset.episodes))
     eval_cfg = dataclasses.asdict(
         EvalConfig(
@@ -168,14 +210,16 @@ def evaluation_units(
     for task, condition in preset.cases:
         for train_seed in preset.train_seeds:
             for method in preset.methods:
+                spec = parse_method(method)
+                limit = spec.max_seeds
                 units.append(
                     WorkUnit(
                         run_dir=str(run_dir),
                         checkpoint=str(checkpoints[(task, train_seed)]),
                         task=task,
                         condition=condition,
-                        method=parse_method(method).name,
-                        seeds=seeds,
+                        method=spec.name,
+                        seeds=seeds if limit is None else seeds[:limit],
                         env={"max_episode_steps": preset.max_episode_steps},
                         eval=eval_cfg,
                         train_seed=train_seed,
@@ -184,36 +228,28 @@ def evaluation_units(
     return units
 
 
-def _check_cases(preset: BenchPreset) -> None:
-    """Every case's task, condition and step limit, and at least one method: ValueError before any work."""
-    from .envs import EnvConfig
-
-    if not preset.methods:
-        raise ValueError("methods must name at least one strategy (e.g. fixed-8 dvac-alpha2), got none")
-    for task, condition in preset.cases:
-        EnvConfig(task=task, condition=condition, max_episode_steps=preset.max_episode_steps)
-
-
 def prepare_units(units: Sequence[WorkUnit], *, redo: bool = False) -> None:
     """Before a run: with ``redo``, discard the units' recorded episodes; else refuse stale ones.
 
-    Raises :class:`~dvac.bench.rundir.StaleEpisodesError` (one line: the file, the first differing
+    Raises :class:`~dvac.bench.fingerprint.StaleEpisodesError` (one line: the file, the first differing
     fingerprint field, the ways out) when a unit's recorded episodes were made by something else.
     """
     from .evaluate import unit_fingerprint
 
     for unit in units:
-        path = episodes_path(unit.run_dir, unit.task, unit.condition, unit.method, unit.train_seed)
         if redo:
-            path.unlink(missing_ok=True)
+            unit.path.unlink(missing_ok=True)
         else:
-            check_recorded(path, read_jsonl(path), unit_fingerprint(unit))
+            check_recorded(unit.path, read_jsonl(unit.path), unit_fingerprint(unit))
 
 
 def evaluate_units(units: list[WorkUnit], runner: Runner, *, progress: bool = True) -> None:
     with EpisodeProgress(units, progress):
         for _unit, _result in runner.run(run_unit, units):
             pass
+
+
+_WAY_OUT = "use another --run-dir"
 
 
 def run_bench(
@@ -228,24 +264,26 @@ def run_bench(
 ) -> dict[str, Any]:
     """Run the whole benchmark for ``preset`` into ``run_dir``; returns the summary (also summary.json).
 
-    Holds the run directory's lock throughout; ``redo`` redoes every stage: datasets, checkpoints and
-    episodes.
+    Every check runs first (nothing is written before they pass); then the run holds the directory's lock
+    throughout. ``redo`` redoes every stage: datasets, checkpoints and episodes.
     """
     if isinstance(preset, str):
         preset = get_preset(preset)
-    run_dir = Path(run_dir)
-    check_writable(run_dir)
-    with lock_run_dir(run_dir):
-        return _run_bench(preset, run_dir, workers=workers, redo=redo, progress=progress, report=report,
-                          runner_factory=runner_factory)
-
-
-def _run_bench(preset: BenchPreset, run_dir: Path, *, workers: int | None, redo: bool, progress: bool,
-               report: bool, runner_factory: Callable[[int], Runner]) -> dict[str, Any]:
-    _check_cases(preset)
-    started = time.time()
+    _check_preset(preset)
     n_workers = preset.workers if workers is None else workers
     runner = runner_factory(n_workers)
+    run_dir = Path(run_dir)
+    check_kind(run_dir, "bench", way_out=_WAY_OUT)
+    check_writable(run_dir)
+    with lock_run_dir(run_dir):
+        check_kind(run_dir, "bench", way_out=_WAY_OUT)  # again under the lock: nobody wrote in between
+        return _run_bench(preset, run_dir, n_workers=n_workers, runner=runner, redo=redo, progress=progress,
+                          report=report)
+
+
+def _run_bench(preset: BenchPreset, run_dir: Path, *, n_workers: int, runner: Runner, redo: bool, progress: bool,
+               report: bool) -> dict[str, Any]:
+    started = time.time()
     # One session for every stage (a Ray runner starts its cluster once); training runs on the same runner.
     session = getattr(runner, "session", None)
     stage_s: dict[str, float] = {}  # wall time per stage of this invocation (a resumed stage counts its rest)
@@ -258,69 +296,79 @@ def _run_bench(preset: BenchPreset, run_dir: Path, *, workers: int | None, redo:
         stage_s["train"], mark = time.time() - mark, time.time()
         units = evaluation_units(preset, run_dir, checkpoints)
         prepare_units(units, redo=redo)
-        write_run_manifest(run_dir, preset, units)
+        write_run_manifest(run_dir, "bench", preset, units)
         _log(
             f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with {n_workers} "
             f"worker(s): {run_dir / 'episodes'}"
         )
         evaluate_units(units, runner, progress=progress)
         stage_s["eval"] = time.time() - mark
-    write_run_manifest(run_dir, preset, units, wall_time_s=time.time() - started,
+    write_run_manifest(run_dir, "bench", preset, units, wall_time_s=time.time() - started,
                        stage_s={**stage_s, "workers": n_workers, "runner": type(runner).__name__})
-    if report:  # the report writes summary.json too: load and summarize the run once, there
-        import json
-
-        from .report import build_report
-
-        paths = build_report(run_dir)
-        _log(f"report: {paths.html} and {paths.markdown}")
-        summary = json.loads(paths.summary.read_text())
-    else:
-        from .analysis import load_run, summarize, write_summary
-
-        run = load_run(run_dir)
-        summary = summarize(run)
-        write_summary(run, summary=summary)
-    _log(f"summary: {run_dir / 'summary.json'}")
+    summary, _notes = finish_run(run_dir, report=report)
     return summary
 
 
+def finish_run(run_dir: str | os.PathLike, *, report: bool) -> tuple[dict[str, Any], tuple[str, ...]]:
+    """Load the finished run once and write ``summary.json`` (and, with ``report``, the report files).
+
+    Returns the summary and the loading notes (a truncated line, episodes outside the plan, ...).
+    """
+    from .analysis import load_run, summarize
+
+    run = load_run(run_dir)
+    if report:
+        from .report import build_report
+
+        paths = build_report(run)
+        _log(f"report: {paths.html} and {paths.markdown}")
+        summary = json.loads(paths.summary.read_text())
+    else:
+        summary = summarize(run)
+        write_summary(run.run_dir, summary)
+    _log(f"summary: {Path(run_dir) / 'summary.json'}")
+    return summary, run.notes
+
+
 def write_run_manifest(
-    run_dir: Path, preset: BenchPreset, units: list[WorkUnit], *, wall_time_s: float | None = None,
+    run_dir: Path, kind: str, preset: BenchPreset, units: list[WorkUnit], *, wall_time_s: float | None = None,
     stage_s: dict[str, Any] | None = None,
 ) -> None:
-    """run.json: what the run is, what it expects, and measured timing (policy latency from the episodes;
+    """run.json: what the run is, what it plans, and measured timing (policy latency from the episodes;
     ``stage_s``: this invocation's wall seconds per stage, with its worker count and runner)."""
     latency, calls = 0.0, 0
     for u in units:
-        for rec in read_jsonl(
-            episodes_path(u.run_dir, u.task, u.condition, u.method, u.train_seed)
-        ):
+        for rec in read_jsonl(u.path):
             latency += float(rec.get("inference_time_s", 0.0))
             calls += int(rec.get("policy_calls", 0))
-    manifest = {
-        "format_version": RUN_FORMAT_VERSION,
-        "preset": preset.name,
-        "config": preset.to_dict(),
-        "versions": run_versions(),
-        "expected_units": [
-            {
-                "task": u.task,
-                "condition": u.condition,
-                "method": u.method,
-                "seeds": list(u.seeds),
-                "train_seed": u.train_seed,
-            }
-            for u in units
-        ],
+    write_plan(
+        run_dir, kind=kind, preset=preset.name, config=preset.to_dict(), versions=run_versions(),
+        units=[PlannedUnit(u.unit_key, tuple(u.seeds)) for u in units],
         # MetaWorld's control period: frame_skip 5 x MuJoCo timestep 0.0025 s = 12.5 ms.
-        "control_period_s": 0.0125,
-        "policy_latency_s": latency / calls if calls else None,
-        "wall_time_s": wall_time_s,
-        "stage_s": stage_s,
-        "status": "complete" if wall_time_s is not None else "running",
-    }
-    atomic_write_json(run_dir / "run.json", manifest)
+        control_period_s=0.0125,
+        policy_latency_s=latency / calls if calls else None,
+        wall_time_s=wall_time_s,
+        stage_s=stage_s,
+        status="complete" if wall_time_s is not None else "running",
+    )
+
+
+def _check_checkpoint(checkpoint: Path) -> dict[str, Any]:
+    """The checkpoint's config document, once its weights file has been opened and its tensors listed: a
+    corrupt checkpoint is refused before anything is written, not in a worker after the plan."""
+    from safetensors import safe_open
+
+    document = checkpoint_document(checkpoint)
+    weights = checkpoint / "model.safetensors"
+    if not weights.is_file():
+        raise FileNotFoundError(f"checkpoint {str(checkpoint)!r} has no weights (expected {weights})")
+    try:
+        with safe_open(str(weights), framework="np") as handle:
+            if not list(handle.keys()):
+                raise ValueError("no tensors")
+    except Exception as err:  # safetensors raises its own error type for a corrupt header
+        raise ValueError(f"corrupt checkpoint weights {weights}: {err}") from err
+    return document
 
 
 def plan_eval(
@@ -341,20 +389,18 @@ def plan_eval(
     """Validate a stand-alone evaluation (one checkpoint, task and condition) and plan its units; writes nothing.
 
     Raises ValueError (FileNotFoundError for a missing checkpoint) naming the bad argument: an unknown task,
-    condition or method, no method, a method that does not fit the checkpoint's chunk size, or a task the
-    checkpoint was not trained on (unless ``allow_task_mismatch``; a multi-task checkpoint always refuses one).
+    condition or method, no method, a method that does not fit the checkpoint's chunk size, the Euler steps
+    or the latency, a corrupt checkpoint, or a task the checkpoint was not trained on (unless
+    ``allow_task_mismatch``; a multi-task checkpoint always refuses one).
     """
-    from .envs import resolve_task
+    from .envs import EnvConfig, resolve_task
 
-    specs = [parse_method(m) for m in methods]
-    if not specs:
-        raise ValueError("methods must name at least one strategy (e.g. fixed-8 dvac-alpha2), got none")
     task = resolve_task(task)
+    EnvConfig(task=task, condition=condition, max_episode_steps=max_episode_steps)
     checkpoint = Path(checkpoint)
-    document = checkpoint_document(checkpoint)
+    document = _check_checkpoint(checkpoint)
     horizon = int(document["policy_config"].get("chunk_size", 0))
-    for spec in specs:
-        spec.check_chunk_size(horizon)
+    specs = check_methods(methods, chunk_size=horizon, num_steps=num_steps, latency_steps=latency_steps)
     trained = document.get("tasks")
     if trained and task not in trained:
         multi = len(trained) > 1 or int(document["policy_config"].get("num_tasks", 1)) > 1
@@ -380,18 +426,27 @@ def plan_eval(
     return units, preset
 
 
-def write_eval_manifest(
+def run_eval(
     run_dir: str | os.PathLike,
     checkpoint: str | os.PathLike,
     task: str,
     *,
+    runner: Runner,
     redo: bool = False,
+    progress: bool = True,
     **plan: Any,
-) -> tuple[list[WorkUnit], BenchPreset]:
-    """:func:`plan_eval`, then :func:`prepare_units` and run.json (the caller holds the run's lock)."""
+) -> tuple[dict[str, Any], tuple[str, ...]]:
+    """``dvac eval``: plan (every check first), then, holding the run's lock, refuse stale episodes, write the
+    plan, evaluate, and write the summary. Returns the summary and the run's loading notes."""
+    started = time.time()
     units, preset = plan_eval(run_dir, checkpoint, task, **plan)
     run_dir = Path(run_dir)
+    check_kind(run_dir, "eval", way_out=_WAY_OUT)
     check_writable(run_dir)
-    prepare_units(units, redo=redo)
-    write_run_manifest(run_dir, preset, units)
-    return units, preset
+    with lock_run_dir(run_dir):
+        check_kind(run_dir, "eval", way_out=_WAY_OUT)
+        prepare_units(units, redo=redo)
+        write_run_manifest(run_dir, "eval", preset, units)
+        evaluate_units(units, runner, progress=progress)
+        write_run_manifest(run_dir, "eval", preset, units, wall_time_s=time.time() - started)
+        return finish_run(run_dir, report=False)

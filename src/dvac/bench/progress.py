@@ -8,7 +8,7 @@ from typing import Any
 
 from dvac.records import read_jsonl
 
-from .evaluate import WorkUnit, episodes_path
+from .evaluate import WorkUnit
 
 __all__ = ["EpisodeProgress"]
 
@@ -28,7 +28,7 @@ class EpisodeProgress:
         done = succ = 0
         for u in self.units:
             planned = set(u.seeds)
-            path = episodes_path(u.run_dir, u.task, u.condition, u.method, u.train_seed)
+            path = u.path
             outcome = {int(r["seed"]): bool(r.get("success")) for r in read_jsonl(path) if r.get("seed") in planned}
             done += len(outcome)
             succ += sum(outcome.values())

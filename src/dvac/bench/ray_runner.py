@@ -39,11 +39,10 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from dvac._validate import require_int
-from dvac.execution import parse_method
 from dvac.records import read_jsonl, write_episodes
 
-from .evaluate import UnitResult, WorkUnit, episodes_path, run_unit, unit_fingerprint
-from .rundir import check_recorded
+from .evaluate import UnitResult, WorkUnit, run_unit, unit_fingerprint
+from .fingerprint import check_recorded
 from .runner import set_worker_threads
 
 __all__ = ["RayRunner", "ray_available"]
@@ -253,10 +252,7 @@ class RayRunner:
     @staticmethod
     def _path(unit: WorkUnit) -> Path:
         """The unit's episode file, named as :func:`run_unit` names it (canonical task and method names)."""
-        from .envs.config import resolve_task
-
-        method = parse_method(unit.method).name
-        return episodes_path(unit.run_dir, resolve_task(unit.task), unit.condition, method, unit.train_seed)
+        return unit.path
 
     def _write(
         self, unit: WorkUnit, part: WorkUnit, records: list[dict[str, Any]],

@@ -122,12 +122,41 @@ class MethodSpec:
         """Raise when the method cannot run with chunks of ``chunk_size`` actions."""
         self.family.check(self.config, chunk_size)
 
+    @property
+    def max_seeds(self) -> int | None:
+        """How many of a unit's layout seeds the strategy runs (the first ones), or None for all of them."""
+        limit = getattr(self.config, "max_seeds", None)
+        return limit if isinstance(limit, int) else None
+
+    def check_latency(self, chunk_size: int, latency: int) -> None:
+        """Raise ValueError when the method cannot run with inference delay ``latency`` and chunks of
+        ``chunk_size`` actions: the executor's own check, on a shape-only policy (no model needed)."""
+        if not latency:
+            return
+        try:
+            executor = self.family.build(self.config, _ShapeOnly(chunk_size), num_envs=1, record=False)
+        except ValueError:  # built only where the benchmark supplies what it needs (the simulator)
+            return
+        executor.latency = latency
+
     def build_executor(self, policy: ChunkPolicy, num_envs: int, *, record: bool = True, latency: int = 0) -> ChunkExecutor:
         """The family's executor; ``latency`` d > 0 simulates chunks arriving d control steps late."""
         executor = self.family.build(self.config, policy, num_envs=num_envs, record=record)
         if latency:
             executor.latency = latency
         return executor
+
+
+class _ShapeOnly:
+    """A chunk policy that only has a chunk size: enough to build an executor and check its settings."""
+
+    def __init__(self, chunk_size: int, *, weak: bool = True) -> None:
+        self.chunk_size = chunk_size
+        if weak:  # strategies that contrast with a weak policy find one
+            self.weak_policy = _ShapeOnly(chunk_size, weak=False)
+
+    def predict_chunk(self, obs: Any) -> Any:
+        raise RuntimeError("a shape-only policy is for checks, not for rollouts")
 
 
 def parse_method(name: str) -> MethodSpec:

@@ -9,13 +9,7 @@ of ``dvac report`` (writes ``summary.json``; see :mod:`dvac.bench.report`). Modu
 - :mod:`~dvac.bench.analysis.offline_replay`: :func:`replay`, :func:`sweep`, :func:`online_consistency`;
 - :mod:`~dvac.bench.analysis.phase_stats`: N_exec and V_total against the phase labels.
 
-Run directory layout (written by the evaluation loop; ``format_version`` 1)::
-
-    RUN_DIR/
-      run.json                                   preset, config, versions, expected_units,
-                                                 policy_latency_s, control_period_s
-      episodes/<task>__<condition>__<method>.jsonl   one finished episode per line
-      summary.json, analysis.json, report.md, report.html, figures/*.png   (written here)
+The run directory's layout, unit key and plan are :mod:`dvac.rundir`'s; this package reads them.
 
 Every method, fixed-horizon ones included, records the denoising variance ``V(0..H-1)`` of every
 policy call, so any DVAC setting can be *replayed* offline on any trace. A strategy of any kind loads;
@@ -72,14 +66,8 @@ from dvac.bench.analysis.phase_stats import (
     vtotal_phase_distribution,
 )
 from dvac.bench.analysis.run import (
-    ANALYSIS_FILE,
-    EPISODES_DIR,
-    FORMAT_VERSION,
-    SUMMARY_FILE,
     Episode,
-    ExpectedUnit,
     Run,
-    UnitKey,
     load_run,
     select_episodes,
     unique,
@@ -90,28 +78,21 @@ from dvac.bench.analysis.summary import (
     latency_table,
     summarize,
     task_time_s,
-    write_summary,
 )
 from dvac.records import atomic_write_json, to_jsonable
+from dvac.rundir import ANALYSIS_FILE, FORMAT_VERSION
 
 __all__ = [
-    "FORMAT_VERSION",
     "DEFAULT_LATENCY_S",
-    "EPISODES_DIR",
-    "ANALYSIS_FILE",
-    "SUMMARY_FILE",
     "REPLAY_NOTE",
     "ALPHA_GRID",
     "TAU_GRID_SIZE",
-    "UnitKey",
-    "ExpectedUnit",
     "Episode",
     "Run",
     "ReplaySettings",
     "ReplayResult",
     "load_run",
     "summarize",
-    "write_summary",
     "select_episodes",
     "replay",
     "phase_correlation",

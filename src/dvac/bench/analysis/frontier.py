@@ -202,6 +202,8 @@ class CaseData:
 
     task: str
     condition: str
+    train_seed: int
+    """The training seed of the case's policy (a run with several training seeds has one case per seed)."""
     methods: tuple[str, ...]
     kinds: tuple[str, ...]
     """``strategy.kind`` of each method."""
@@ -214,7 +216,7 @@ class CaseData:
     ``exec_count`` (sum and number of recorded executed lengths)."""
 
 
-def case_data(task: str, condition: str, episodes: Mapping[str, Sequence[Any]]) -> CaseData:
+def case_data(task: str, condition: str, episodes: Mapping[str, Sequence[Any]], train_seed: int = 0) -> CaseData:
     """Arrange a case's episodes (objects with ``seed, kind, success, policy_calls, nfe, steps,
     exec_lengths``, e.g. :class:`~dvac.bench.analysis.run.Episode`) by method and seed."""
     methods = tuple(m for m, eps in episodes.items() if eps)
@@ -232,13 +234,14 @@ def case_data(task: str, condition: str, episodes: Mapping[str, Sequence[Any]]) 
                                        lengths.size), strict=True):
                 values[name][i, j] = float(v)
     kinds = tuple(str(episodes[m][0].kind) for m in methods)
-    return CaseData(task, condition, methods, kinds, seeds, mask, values)
+    return CaseData(task, condition, require_int("train_seed", train_seed, low=0), methods, kinds, seeds, mask, values)
 
 
-def bootstrap_stream(seed: int, task: str, condition: str) -> list[int]:
-    """The bootstrap's random stream of a case: fixed by the seed and the case's names (not its position in
-    the run), so adding a case leaves every other case's CIs unchanged."""
-    return [require_int("seed", seed, low=0), zlib.crc32(task.encode()), zlib.crc32(condition.encode())]
+def bootstrap_stream(seed: int, task: str, condition: str, train_seed: int = 0) -> list[int]:
+    """The bootstrap's random stream of a case: fixed by the seed and the case's names and training seed (not
+    its position in the run), so adding a case leaves every other case's CIs unchanged."""
+    stream = [require_int("seed", seed, low=0), zlib.crc32(task.encode()), zlib.crc32(condition.encode())]
+    return stream + [require_int("train_seed", train_seed, low=0)] if train_seed else stream
 
 
 def resample_weights(n_seeds: int, resamples: int, seed: Sequence[int] | int) -> np.ndarray:
@@ -299,7 +302,7 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         position}, null (or None), vs_baseline (or None)``. ``boot[name]``: the resampled gaps, (B,) per
         key ``<axis>`` and ``"null"``, for :func:`pool_cases` (not JSON; drop before writing).
     """
-    weights = resample_weights(data.seeds.size, resamples, bootstrap_stream(seed, data.task, data.condition))
+    weights = resample_weights(data.seeds.size, resamples, bootstrap_stream(seed, data.task, data.condition, data.train_seed))
     kinds = np.array(data.kinds)
     fixed = np.flatnonzero(kinds == FIXED_KIND)
     random_ = np.flatnonzero(kinds == RANDOM_KIND)
@@ -359,7 +362,8 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         ({"method": data.methods[i], "n_exec": float(point["n_exec"][0, i]), "success": float(point["success"][0, i])}
          for i in random_), key=lambda p: p["n_exec"])}
     boot = {name: {k: gap[k][1:, i] for k in (*AXES, "null")} for i, name in enumerate(data.methods)}
-    return {"task": data.task, "condition": data.condition, "n_seeds": int(data.seeds.size), "curves": curves,
+    return {"task": data.task, "condition": data.condition, "train_seed": data.train_seed,
+            "n_seeds": int(data.seeds.size), "curves": curves,
             "methods": methods, "boot": boot}
 
 

@@ -14,8 +14,9 @@ from typing import Any
 
 import numpy as np
 
-from dvac.bench.analysis.run import EPISODES_DIR, Run, UnitKey
+from dvac.bench.analysis.run import Run
 from dvac.records import read_jsonl
+from dvac.rundir import UnitKey, episodes_path
 
 __all__ = ["EventKey", "PerturbationEvent", "EpisodeExtras", "parse_events", "parse_extras", "load_perturbations"]
 
@@ -112,7 +113,7 @@ def load_perturbations(run: Run) -> dict[EventKey, EpisodeExtras]:
     for key in run.units:
         if key.task not in tasks:
             continue
-        path = run.run_dir / EPISODES_DIR / key.filename
+        path = episodes_path(run.run_dir, key)
         for lineno, record in enumerate(read_jsonl(path), start=1):
             extras[(key, int(record["seed"]))] = parse_extras(record, where=f"{path}:{lineno}")
     return extras

@@ -47,9 +47,10 @@ from dvac.bench.analysis.perturbation_events import (
     parse_events,
     parse_extras,
 )
-from dvac.bench.analysis.run import Episode, Run, UnitKey, unique
+from dvac.bench.analysis.run import Episode, Run, unique
 from dvac.bench.stats import paired_breakdown, wilson_interval
 from dvac.records import to_jsonable
+from dvac.rundir import UnitKey
 
 __all__ = [
     "DELAY_BINS",
@@ -206,9 +207,10 @@ def summarize_reaction(run: Run, extras: Mapping[EventKey, EpisodeExtras]) -> di
     per case whether the applied displacements were identical across methods seed by seed.
     """
     rows, pooled, schedule = [], [], []
-    cases = unique((k.task, k.condition) for k in run.units if k.condition != "clean")
-    for task, condition in cases:
-        keys = [k for k in run.units if (k.task, k.condition) == (task, condition)]
+    cases = unique(k.case for k in run.units if k.condition != "clean")
+    for case in cases:
+        task, condition, train_seed = case
+        keys = [k for k in run.units if k.case == case]
         if not any(_events(extras, k, ep.seed) for k in keys for ep in run.episodes[k]):
             continue  # a condition without displacements (noise)
         case_pairs: list[tuple[int | None, bool]] = []
@@ -216,7 +218,8 @@ def summarize_reaction(run: Run, extras: Mapping[EventKey, EpisodeExtras]) -> di
             row, pairs = _unit_reaction(run, key, extras)
             rows.append(row)
             case_pairs += pairs
-        pooled.append({"task": task, "condition": condition, "methods": [k.method for k in keys],
+        pooled.append({"task": task, "condition": condition, "train_seed": train_seed,
+                       "methods": [k.method for k in keys],
                        "bins": success_by_delay(case_pairs)})
         schedule.append(_schedule_agreement(run, keys, extras, task, condition))
     return to_jsonable({
@@ -282,7 +285,7 @@ def _unit_reaction(
 ) -> tuple[dict[str, Any], list[tuple[int | None, bool]]]:
     """One row of :func:`summarize_reaction` and the unit's (first delay, success) pairs."""
     episodes = run.episodes[key]
-    clean_key = UnitKey(key.task, "clean", key.method)
+    clean_key = key._replace(condition="clean")
     twins = {ep.seed: ep for ep in run.episodes.get(clean_key, ())}
     delays: list[int] = []
     censored = 0
@@ -330,7 +333,7 @@ def _unit_reaction(
             response[f"{prefix}{name}_ratio_median"] = stats["median"]
             response[f"{prefix}{name}_ratio_above_1"] = stats["above_1"]
     row = {
-        "task": key.task, "condition": key.condition, "method": key.method,
+        "task": key.task, "condition": key.condition, "method": key.method, "train_seed": key.train_seed,
         "kind": episodes[0].kind if episodes else None,
         "episodes": n,
         "success_rate": successes / n if n else math.nan,

@@ -2,61 +2,29 @@
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 
 from dvac.records import EPISODE_FIELDS, read_jsonl
+from dvac.rundir import EPISODES_DIR, FORMAT_VERSION, PlannedUnit, UnitKey, read_plan
 
 __all__ = [
     "FORMAT_VERSION",
     "EPISODES_DIR",
-    "ANALYSIS_FILE",
-    "SUMMARY_FILE",
     "UnitKey",
-    "ExpectedUnit",
+    "PlannedUnit",
     "Episode",
     "Run",
     "unique",
     "load_run",
     "select_episodes",
 ]
-
-FORMAT_VERSION = 1
-"""The only run-directory format this package reads."""
-
-EPISODES_DIR = "episodes"
-"""Sub-directory of a run holding one ``<task>__<condition>__<method>.jsonl`` file per unit."""
-ANALYSIS_FILE = "analysis.json"
-SUMMARY_FILE = "summary.json"
-
-
-class UnitKey(NamedTuple):
-    """One evaluation unit: a (task, condition, method) triple; its episodes share one JSONL file."""
-
-    task: str
-    condition: str
-    method: str
-
-    @property
-    def filename(self) -> str:
-        return f"{self.task}__{self.condition}__{self.method}.jsonl"
-
-
-@dataclass(frozen=True)
-class ExpectedUnit:
-    """A unit the run planned to evaluate, with the seeds it planned (from ``run.json``)."""
-
-    key: UnitKey
-    """Which task, condition and method."""
-    seeds: tuple[int, ...]
-    """The planned episode seeds, in planned order."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,6 +37,8 @@ class Episode:
     task: str
     condition: str
     method: str
+    train_seed: int
+    """The training seed of the policy that produced it (from its unit's file name)."""
     strategy: Mapping[str, Any]
     """The execution strategy, e.g. ``{"kind": "fixed", "n": 8}`` or ``{"kind": "dvac", "alpha": 2.0, ...}``;
     any non-empty string kind loads (``"fixed"`` and ``"dvac"`` are the ones the analyses single out)."""
@@ -101,7 +71,7 @@ class Episode:
 
     @property
     def key(self) -> UnitKey:
-        return UnitKey(self.task, self.condition, self.method)
+        return UnitKey(self.task, self.condition, self.method, self.train_seed)
 
     @property
     def kind(self) -> str:
@@ -114,13 +84,22 @@ class Episode:
         return self.operating[self.call_steps]
 
     @classmethod
-    def from_record(cls, record: Mapping[str, Any], *, where: str = "record") -> Episode:
-        """Parse one JSONL record; ``where`` (e.g. ``"file.jsonl:3"``) prefixes error messages."""
+    def from_record(cls, record: Mapping[str, Any], *, where: str = "record", train_seed: int = 0) -> Episode:
+        """Parse one JSONL record; ``where`` (e.g. ``"file.jsonl:3"``) prefixes error messages.
+
+        ``train_seed`` is the unit's (records do not repeat it; a fingerprinted record's own
+        ``fingerprint.train_seed`` must agree with it).
+        """
         if not isinstance(record, Mapping):
             raise ValueError(f"{where}: an episode record must be a JSON object, got {type(record).__name__}")
         absent = [name for name in EPISODE_FIELDS if name not in record]
         if absent:
             raise ValueError(f"{where}: episode record lacks field(s) {absent}")
+        fingerprint = record.get("fingerprint")
+        if isinstance(fingerprint, Mapping) and "train_seed" in fingerprint \
+                and fingerprint["train_seed"] != train_seed:
+            raise ValueError(f"{where}: record was made by training seed {fingerprint['train_seed']!r}, but its "
+                             f"file is for train_seed={train_seed}")
         strategy = record["strategy"]
         kind = strategy.get("kind") if isinstance(strategy, Mapping) else None
         if not isinstance(kind, str) or not kind:
@@ -161,6 +140,7 @@ class Episode:
             task=str(record["task"]),
             condition=str(record["condition"]),
             method=str(record["method"]),
+            train_seed=int(train_seed),
             strategy=dict(strategy),
             seed=int(record["seed"]),
             success=bool(record["success"]),
@@ -189,7 +169,9 @@ class Run:
     preset: str
     config: Mapping[str, Any]
     versions: Mapping[str, Any]
-    expected_units: tuple[ExpectedUnit, ...]
+    kind: str
+    """What wrote the run: ``"bench"``, ``"eval"`` or ``"trace"`` (see :mod:`dvac.rundir`)."""
+    expected_units: tuple[PlannedUnit, ...]
     policy_latency_s: float
     """Measured mean inference time per policy call (seconds)."""
     control_period_s: float
@@ -197,7 +179,8 @@ class Run:
     episodes: Mapping[UnitKey, tuple[Episode, ...]]
     """Finished episodes per unit (planned units first, in planned order; each sorted by seed)."""
     missing: tuple[Mapping[str, Any], ...]
-    """Planned units or seeds without a finished episode: ``{task, condition, method, reason, missing_seeds}``."""
+    """Planned units or seeds without a finished episode: ``{task, condition, method, train_seed, reason,
+    missing_seeds}``."""
     notes: tuple[str, ...] = field(default=())
     """Tolerated oddities while loading (a truncated last line, a duplicated seed)."""
 
@@ -217,6 +200,11 @@ class Run:
     @property
     def complete(self) -> bool:
         return not self.missing
+
+    @property
+    def train_seeds(self) -> list[int]:
+        """The training seeds with episodes, in first-seen order."""
+        return unique(key.train_seed for key in self.units)
 
     def method_kind(self, method: str) -> str:
         """The strategy kind (e.g. ``"fixed"`` or ``"dvac"``) of a method name present in the run."""
@@ -253,49 +241,10 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
             is malformed (other than a truncated last line).
     """
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise FileNotFoundError(f"run directory not found: run_dir={str(run_dir)!r}")
-    meta_path = run_dir / "run.json"
-    if not meta_path.is_file():
-        raise FileNotFoundError(f"{meta_path} not found: {str(run_dir)!r} is not a benchmark run directory")
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{meta_path}: invalid JSON: {exc.msg}") from exc
-    if not isinstance(meta, Mapping):
-        raise ValueError(f"{meta_path}: must hold a JSON object")
-    version = meta.get("format_version")
-    if version != FORMAT_VERSION:
-        raise ValueError(
-            f"{meta_path}: format_version={version!r} is not supported (this dvac reads format_version={FORMAT_VERSION})"
-        )
-    expected = []
-    for i, unit in enumerate(meta.get("expected_units", [])):
-        try:
-            key = UnitKey(str(unit["task"]), str(unit["condition"]), str(unit["method"]))
-            seeds = tuple(int(s) for s in unit["seeds"])
-        except (KeyError, TypeError) as exc:
-            raise ValueError(f"{meta_path}: expected_units[{i}] needs task, condition, method, seeds: {unit!r}") from exc
-        expected.append(ExpectedUnit(key, seeds))
-
+    plan = read_plan(run_dir)
+    expected = list(plan.units)
     notes: list[str] = []
-    episodes_dir = run_dir / EPISODES_DIR
-    files: dict[UnitKey, Path | None] = {unit.key: None for unit in expected}
-    if episodes_dir.is_dir():
-        by_name = {unit.key.filename: unit.key for unit in expected}
-        for path in sorted(episodes_dir.glob("*.jsonl")):
-            key = by_name.get(path.name)
-            if key is None and expected:  # a unit this run does not plan (an earlier run's): left out
-                notes.append(f"{path.name}: left out (not a unit of this run's plan in run.json)")
-                continue
-            if key is None:  # no plan (a trace recording): every file is loaded, named by its file
-                parts = path.stem.split("__")
-                if len(parts) != 3:
-                    notes.append(f"{path.name}: ignored (not <task>__<condition>__<method>.jsonl)")
-                    continue
-                key = UnitKey(*parts)
-            files[key] = path
-
+    files = _unit_files(run_dir, expected, notes)
     planned_seeds = {unit.key: set(unit.seeds) for unit in expected}
     episodes: dict[UnitKey, tuple[Episode, ...]] = {}
     for key, path in files.items():
@@ -307,7 +256,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
             notes.append(f"{name}:{lineno}: skipped a truncated last line (interrupted write)")
 
         for lineno, record in enumerate(read_jsonl(path, on_torn=note_torn), start=1):
-            episode = Episode.from_record(record, where=f"{path}:{lineno}")
+            episode = Episode.from_record(record, where=f"{path}:{lineno}", train_seed=key.train_seed)
             if episode.key != key:
                 raise ValueError(f"{path}:{lineno}: record is for {tuple(episode.key)}, but the file is for {tuple(key)}")
             if episode.seed in by_seed:
@@ -331,19 +280,39 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
         reason = "no episode file" if files.get(unit.key) is None else "incomplete"
         missing.append({**unit.key._asdict(), "reason": reason, "expected": len(unit.seeds),
                         "found": len(unit.seeds) - len(absent), "missing_seeds": absent})
+    latency, period = plan.get_float("policy_latency_s"), plan.get_float("control_period_s")
     return Run(
         run_dir=run_dir,
-        preset=str(meta.get("preset", "")),
-        config=dict(meta.get("config", {})),
-        versions=dict(meta.get("versions", {})),
+        preset=plan.preset,
+        config=plan.config,
+        versions=plan.versions,
+        kind=plan.kind,
         expected_units=tuple(expected),
         # null (not measured yet, e.g. a run interrupted before any episode) reads as unknown.
-        policy_latency_s=float(meta.get("policy_latency_s") if meta.get("policy_latency_s") is not None else math.nan),
-        control_period_s=float(meta.get("control_period_s") if meta.get("control_period_s") is not None else math.nan),
+        policy_latency_s=math.nan if latency is None else latency,
+        control_period_s=math.nan if period is None else period,
         episodes=episodes,
         missing=tuple(missing),
         notes=tuple(notes),
     )
+
+
+def _unit_files(run_dir: Path, expected: Sequence[PlannedUnit], notes: list[str]) -> dict[UnitKey, Path | None]:
+    """Each unit's episode file (None where absent): the planned units', or every well-named file when the
+    run plans nothing (a trace recording). Files of units outside a plan are left out, with a note."""
+    files: dict[UnitKey, Path | None] = {unit.key: None for unit in expected}
+    episodes_dir = run_dir / EPISODES_DIR
+    if not episodes_dir.is_dir():
+        return files
+    for path in sorted(episodes_dir.glob("*.jsonl")):
+        key = UnitKey.from_filename(path.name)
+        if key is None:
+            notes.append(f"{path.name}: ignored (not <task>__<condition>__<method>[__s<train seed>].jsonl)")
+        elif expected and key not in files:  # a unit this run does not plan (an earlier run's): left out
+            notes.append(f"{path.name}: left out (not a unit of this run's plan in run.json)")
+        else:
+            files[key] = path
+    return files
 
 
 def select_episodes(run: Run, methods: Sequence[str] | None = None) -> list[Episode]:

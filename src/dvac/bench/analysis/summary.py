@@ -4,9 +4,7 @@ paired McNemar tests with Holm-adjusted p, the paper-style table against a defau
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,11 +22,11 @@ from dvac.bench.analysis.frontier import (
     pool_cases,
 )
 from dvac.bench.analysis.reaction import reaction_summary
-from dvac.bench.analysis.run import SUMMARY_FILE, Run, UnitKey, unique
+from dvac.bench.analysis.run import Run, unique
 from dvac.bench.stats import holm_adjust, paired_breakdown, wilson_interval
-from dvac.records import atomic_write_json
+from dvac.rundir import UnitKey
 
-__all__ = ["DEFAULT_LATENCY_S", "FRONTIER_METHOD", "task_time_s", "summarize", "write_summary", "latency_table",
+__all__ = ["DEFAULT_LATENCY_S", "FRONTIER_METHOD", "task_time_s", "summarize", "latency_table", "case_key", "case_title", "task_cell",
            "frontier_cases"]
 
 DEFAULT_LATENCY_S = 0.1
@@ -102,6 +100,7 @@ def _unit_row(run: Run, key: UnitKey) -> dict[str, Any]:
         "task": key.task,
         "condition": key.condition,
         "method": key.method,
+        "train_seed": key.train_seed,
         "kind": eps[0].kind,
         "episodes": n,
         "success_rate": successes / n,
@@ -117,11 +116,46 @@ def _unit_row(run: Run, key: UnitKey) -> dict[str, Any]:
     }
 
 
+def case_key(row: Mapping[str, Any]) -> tuple[str, str, int]:
+    """(task, condition, train_seed) of a summary row, paired row or frontier case."""
+    return (row["task"], row["condition"], int(row.get("train_seed", 0)))
+
+
+def case_title(row: Mapping[str, Any], summary: Mapping[str, Any]) -> str:
+    """``task / condition`` of a row or case, with its training seed when the run has several."""
+    title = f"{row['task']} / {row['condition']}"
+    return f"{title} / train seed {row.get('train_seed', 0)}" if len(summary.get("train_seeds", ())) > 1 else title
+
+
+def task_cell(row: Mapping[str, Any], summary: Mapping[str, Any]) -> str:
+    """A table's task cell: the task, with the row's training seed when the run has several."""
+    seeded = len(summary.get("train_seeds", ())) > 1
+    return f"{row['task']} (train seed {row.get('train_seed', 0)})" if seeded else row["task"]
+
+
+def _seed_pooled_rows(run: Run) -> list[dict[str, Any]]:
+    """Per (task, condition, method), success over the episodes of every training seed (each seed's policy is
+    one draw of the recipe, so these rows answer for the recipe, the per-seed rows for one trained policy)."""
+    rows = []
+    for task, condition, method in unique((k.task, k.condition, k.method) for k in run.units):
+        keys = [k for k in run.units if (k.task, k.condition, k.method) == (task, condition, method)]
+        eps = [ep for k in keys for ep in run.episodes[k]]
+        successes = sum(ep.success for ep in eps)
+        lo, hi = wilson_interval(successes, len(eps))
+        rows.append({"task": task, "condition": condition, "method": method, "kind": eps[0].kind,
+                     "train_seeds": [k.train_seed for k in keys], "episodes": len(eps),
+                     "success_rate": successes / len(eps), "success_ci95": [lo, hi],
+                     "per_seed_success": [sum(ep.success for ep in run.episodes[k]) / len(run.episodes[k])
+                                          for k in keys],
+                     "replans_mean": float(np.mean([ep.policy_calls for ep in eps]))})
+    return rows
+
+
 def _paired_rows(run: Run) -> list[dict[str, Any]]:
     rows = []
-    cells = unique((key.task, key.condition) for key in run.units)
-    for task, condition in cells:
-        keys = [k for k in run.units if (k.task, k.condition) == (task, condition)]
+    for case in unique(key.case for key in run.units):
+        task, condition, train_seed = case
+        keys = [k for k in run.units if k.case == case]
         dvac_keys = [k for k in keys if run.episodes[k][0].kind == "dvac"]
         fixed_keys = [k for k in keys if run.episodes[k][0].kind == "fixed"]
         for dk in dvac_keys:
@@ -135,6 +169,7 @@ def _paired_rows(run: Run) -> list[dict[str, Any]]:
                 rows.append({
                     "task": task,
                     "condition": condition,
+                    "train_seed": train_seed,
                     "dvac_method": dk.method,
                     "baseline_method": fk.method,
                     "n_pairs": len(seeds),
@@ -152,13 +187,13 @@ def _paired_rows(run: Run) -> list[dict[str, Any]]:
 
 def frontier_cases(run: Run, *, resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_BOOTSTRAP_SEED,
                    baseline: str = DEFAULT_BASELINE) -> list[dict[str, Any]]:
-    """:func:`~dvac.bench.analysis.frontier.case_frontier` of every (task, condition) of the run, in report
-    order (each keeps its ``boot`` arrays; :func:`summarize` drops them)."""
+    """:func:`~dvac.bench.analysis.frontier.case_frontier` of every case (task, condition, training seed) of
+    the run, in report order (each keeps its ``boot`` arrays; :func:`summarize` drops them)."""
     cases = []
-    for task, condition in unique((key.task, key.condition) for key in run.units):
-        episodes = {k.method: run.episodes[k] for k in run.units if (k.task, k.condition) == (task, condition)}
-        cases.append(case_frontier(case_data(task, condition, episodes), resamples=resamples, seed=seed,
-                                   baseline=baseline))
+    for task, condition, train_seed in unique(key.case for key in run.units):
+        episodes = {k.method: run.episodes[k] for k in run.units if k.case == (task, condition, train_seed)}
+        cases.append(case_frontier(case_data(task, condition, episodes, train_seed), resamples=resamples,
+                                   seed=seed, baseline=baseline))
     return cases
 
 
@@ -168,7 +203,8 @@ def _vs_baseline_rows(cases: list[dict[str, Any]], baseline: str) -> list[dict[s
         for method, m in case["methods"].items():
             if m["vs_baseline"] is None or method == baseline:
                 continue
-            rows.append({"task": case["task"], "condition": case["condition"], "method": method,
+            rows.append({"task": case["task"], "condition": case["condition"], "train_seed": case["train_seed"],
+                         "method": method,
                          "baseline_method": baseline, "d_success": m["vs_baseline"]["d_success"],
                          "d_success_ci95": m["vs_baseline"]["d_success_ci95"],
                          "d_replans_pct": m["vs_baseline"]["d_calls_pct"]})
@@ -199,9 +235,8 @@ def summarize(run: Run, *, resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAU
         of every method against ``baseline``, per case where it ran.
     """
     cases = frontier_cases(run, resamples=resamples, seed=seed, baseline=baseline)
-    by_case = {(c["task"], c["condition"]): c for c in cases}
-    rows = [{**_unit_row(run, key), **_frontier_fields(by_case.get((key.task, key.condition)), key.method)}
-            for key in run.units]
+    by_case = {case_key(c): c for c in cases}
+    rows = [{**_unit_row(run, key), **_frontier_fields(by_case.get(key.case), key.method)} for key in run.units]
     frontier = {
         "method": FRONTIER_METHOD, "resamples": resamples, "seed": seed, "ci": "percentile 95 %",
         "headline_axis": AXIS_LABELS[HEADLINE_AXIS], "axes": {a: AXIS_LABELS[a] for a in AXES},
@@ -211,6 +246,8 @@ def summarize(run: Run, *, resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAU
     }
     return {
         "rows": rows,
+        "train_seeds": run.train_seeds,
+        "pooled_over_train_seeds": _seed_pooled_rows(run) if len(run.train_seeds) > 1 else [],
         "paired": _paired_rows(run),
         "frontier": frontier,
         "vs_baseline": _vs_baseline_rows(cases, baseline),
@@ -219,13 +256,6 @@ def summarize(run: Run, *, resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAU
         "config": dict(run.config),
         "versions": dict(run.versions),
     }
-
-
-def write_summary(run: Run, path: str | os.PathLike[str] | None = None, *,
-                  summary: dict[str, Any] | None = None) -> Path:
-    """Write ``summary`` (default: :func:`summarize` of ``run``) atomically to ``path`` (default
-    ``RUN_DIR/summary.json``)."""
-    return atomic_write_json(path or run.run_dir / SUMMARY_FILE, summarize(run) if summary is None else summary)
 
 
 def latency_table(run: Run, latency_s: float = DEFAULT_LATENCY_S) -> list[dict[str, Any]]:

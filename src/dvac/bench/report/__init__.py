@@ -25,21 +25,21 @@ from pathlib import Path
 from typing import Any
 
 from dvac.bench.analysis import (
-    ANALYSIS_FILE,
     DEFAULT_LATENCY_S,
-    SUMMARY_FILE,
     Run,
     analyze,
     load_run,
     summarize,
 )
 from dvac.bench.analysis.frontier import DEFAULT_BASELINE
+from dvac.bench.analysis.summary import task_cell
 from dvac.bench.report.figures import FIGURE_DPI, FIGURE_SIZE_IN, write_figures
 from dvac.bench.report.frontier_blocks import baseline_blocks, frontier_blocks
 from dvac.bench.report.headline_text import SIGNIFICANCE_LEVEL, headlines, method_label
 from dvac.bench.report.reaction_blocks import reaction_blocks
 from dvac.bench.report.render import Block, fmt, fmt_p, render_html, render_markdown, table
-from dvac.records import atomic_write_json, atomic_write_text
+from dvac.records import atomic_write_text
+from dvac.rundir import ANALYSIS_FILE, write_summary
 
 __all__ = ["FIGURE_SIZE_IN", "FIGURE_DPI", "SIGNIFICANCE_LEVEL", "ReportPaths", "build_report", "headlines",
            "method_label"]
@@ -56,7 +56,7 @@ class ReportPaths:
     figures: tuple[Path, ...]
 
 
-def _missing_blocks(run: Run) -> list[Block]:
+def _missing_blocks(run: Run, summary: Mapping[str, Any]) -> list[Block]:
     planned = sum(len(u.seeds) for u in run.expected_units)
     finished = len(run.all_episodes)
     if run.complete:
@@ -64,17 +64,17 @@ def _missing_blocks(run: Run) -> list[Block]:
     blocks = [Block("p", text=f"Incomplete run: {finished} episodes finished of {planned} planned. The numbers "
                                "below use what is there; the following are missing.")]
     blocks.append(table(["task", "condition", "method", "reason", "finished / planned", "first missing seeds"], [
-        (m["task"], m["condition"], m["method"], m["reason"], f"{m['found']} / {m['expected']}",
+        (task_cell(m, summary), m["condition"], m["method"], m["reason"], f"{m['found']} / {m['expected']}",
          ", ".join(str(s) for s in m["missing_seeds"][:5]) + (" …" if len(m["missing_seeds"]) > 5 else ""))
         for m in run.missing]))
     return blocks
 
 
-def build_report(run_dir: str | os.PathLike[str], *, latency_s: float = DEFAULT_LATENCY_S) -> ReportPaths:
+def build_report(run_dir: str | os.PathLike[str] | Run, *, latency_s: float = DEFAULT_LATENCY_S) -> ReportPaths:
     """Write ``summary.json``, ``analysis.json``, ``figures/*.png``, ``report.md`` and ``report.html``.
 
     Args:
-        run_dir: the run directory.
+        run_dir: the run directory (or the already loaded :class:`Run`).
         latency_s: hypothetical per-call policy latency for the latency-aware time table (default 0.1 s,
             a pi0-sized model), shown next to the run's measured latency.
 
@@ -85,13 +85,13 @@ def build_report(run_dir: str | os.PathLike[str], *, latency_s: float = DEFAULT_
         FileNotFoundError: no such run directory (or no ``run.json``).
         ValueError: the run has no finished episode (nothing to report), or is malformed.
     """
-    run = load_run(run_dir)
+    run = run_dir if isinstance(run_dir, Run) else load_run(run_dir)
     if not run.all_episodes:
         planned = sum(len(u.seeds) for u in run.expected_units)
         raise ValueError(f"nothing to report: the run at {str(run.run_dir)!r} has no finished episodes "
                          f"({planned} planned); run the evaluation first")
     summary = summarize(run)
-    summary_path = atomic_write_json(run.run_dir / SUMMARY_FILE, summary)
+    summary_path = write_summary(run.run_dir, summary)
     analysis = analyze(run, latency_s=latency_s)
     analysis_path = run.run_dir / ANALYSIS_FILE
     figures = write_figures(run, summary, analysis, run.run_dir / "figures")
@@ -108,16 +108,27 @@ def _document(run: Run, summary: Mapping[str, Any], analysis: Mapping[str, Any],
               Block("p", text=f"Preset: {run.preset or '–'}. Measured policy latency "
                                f"{fmt(run.policy_latency_s, 4)} s per call; control period "
                                f"{fmt(run.control_period_s, 4)} s per step.")]
-    blocks += _missing_blocks(run)
+    blocks += _missing_blocks(run, summary)
     blocks += [Block("h2", text="Headline"), Block("list", text="headline", items=tuple(headlines(run, summary)))]
 
     blocks += [Block("h2", text="Summary"), table(
         ["task", "condition", "method", "episodes", "success", "95 % CI", "replans", "steps", "NFE",
          "N_exec mean", "task time (s)"],
-        [(r["task"], r["condition"], r["method"], r["episodes"], fmt(r["success_rate"]),
+        [(task_cell(r, summary), r["condition"], r["method"], r["episodes"], fmt(r["success_rate"]),
           f"[{fmt(r['success_ci95'][0])}, {fmt(r['success_ci95'][1])}]", fmt(r["replans_mean"], 1),
           fmt(r["steps_mean"], 1), fmt(r["nfe_mean"], 0), fmt(r["exec_len_mean"]), fmt(r["task_time_s_mean"]))
          for r in summary["rows"]])]
+    if summary.get("pooled_over_train_seeds"):
+        blocks += [Block("h3", text=f"Pooled over the training seeds {summary['train_seeds']}"),
+                   Block("p", text="Each training seed's policy is one draw of the recipe: the rows above answer for "
+                                   "one trained policy, these for the recipe (episodes of every seed together)."),
+                   table(["task", "condition", "method", "train seeds", "episodes", "success", "95 % CI",
+                          "success per seed", "replans"],
+                         [(r["task"], r["condition"], r["method"], ", ".join(str(s) for s in r["train_seeds"]),
+                           r["episodes"], fmt(r["success_rate"]),
+                           f"[{fmt(r['success_ci95'][0])}, {fmt(r['success_ci95'][1])}]",
+                           " / ".join(fmt(x) for x in r["per_seed_success"]), fmt(r["replans_mean"], 1))
+                          for r in summary["pooled_over_train_seeds"]])]
 
     frontier_figures = [(p, c) for p, c in figures if p.name.startswith("frontier_")]
     figures = [(p, c) for p, c in figures if not p.name.startswith("frontier_")]
@@ -132,7 +143,7 @@ def _document(run: Run, summary: Mapping[str, Any], analysis: Mapping[str, Any],
                                        f"{SIGNIFICANCE_LEVEL:g} family-wise when p (Holm) < {SIGNIFICANCE_LEVEL:g}."))
         blocks.append(table(["task", "condition", "DVAC", "baseline", "pairs", "both", "baseline only",
                               "DVAC only", "neither", "p", "p (Holm)"],
-                             [(p["task"], p["condition"], p["dvac_method"], p["baseline_method"], p["n_pairs"],
+                             [(task_cell(p, summary), p["condition"], p["dvac_method"], p["baseline_method"], p["n_pairs"],
                                p["both"], p["baseline_only"], p["dvac_only"], p["neither"], fmt_p(p["p_value"]),
                                fmt_p(p["p_holm"])) for p in summary["paired"]]))
     else:
@@ -148,7 +159,8 @@ def _document(run: Run, summary: Mapping[str, Any], analysis: Mapping[str, Any],
                                 f"robot. Shown at the measured latency and at {latency_s:g} s per call."),
                table(["task", "condition", "method", "steps", "replans", "time @ measured (s)",
                        f"time @ {latency_s:g} s (s)"],
-                      [(r["task"], r["condition"], r["method"], fmt(r["steps_mean"], 1), fmt(r["replans_mean"], 1),
+                      [(task_cell(r, summary), r["condition"], r["method"], fmt(r["steps_mean"], 1),
+                        fmt(r["replans_mean"], 1),
                         fmt(r["time_measured_s"]), fmt(r["time_at_latency_s"])) for r in analysis["latency"]])]
 
     used = analysis["episodes_used"]

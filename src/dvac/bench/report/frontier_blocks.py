@@ -8,6 +8,8 @@ from typing import Any
 
 from dvac.bench.analysis.frontier import AXIS_LABELS
 from dvac.bench.analysis.run import unique
+from dvac.bench.analysis.summary import case_key, case_title, task_cell
+from dvac.bench.report.frontier_figures import frontier_figure_name
 from dvac.bench.report.headline_text import fmt_gap
 from dvac.bench.report.render import Block, fmt, table
 
@@ -55,10 +57,9 @@ def frontier_blocks(summary: Mapping[str, Any], figures: Sequence[tuple[Path, st
                                "gap is <= 0 by construction (0 on the envelope).")]
     by_name = {path.name: (path, caption) for path, caption in figures}
     for case in frontier["cases"]:
-        task, condition = case["task"], case["condition"]
-        rows = [r for r in summary["rows"] if (r["task"], r["condition"]) == (task, condition)]
+        rows = [r for r in summary["rows"] if case_key(r) == case_key(case)]
         envelope = case["curves"]["calls"]["envelope"]
-        blocks.append(Block("h3", text=f"{task} / {condition} ({case['n_seeds']} layout seeds)"))
+        blocks.append(Block("h3", text=f"{case_title(case, summary)} ({case['n_seeds']} layout seeds)"))
         blocks.append(Block("p", text=("Frontier (envelope on calls per episode): " + ", ".join(envelope) + ". "
                                        if envelope else "No fixed-horizon method: no frontier. ")
                                       + ("Null model: " + ", ".join(p["method"] for p in
@@ -85,9 +86,7 @@ def frontier_blocks(summary: Mapping[str, Any], figures: Sequence[tuple[Path, st
 
 
 def _case_of(name: str, case: Mapping[str, Any]) -> bool:
-    from dvac.bench.report.canvas import safe_name
-
-    return name == f"frontier_{safe_name(case['task'])}__{safe_name(case['condition'])}.png"
+    return name == frontier_figure_name(case)
 
 
 def baseline_blocks(summary: Mapping[str, Any], baseline: str) -> list[Block]:
@@ -99,16 +98,16 @@ def baseline_blocks(summary: Mapping[str, Any], baseline: str) -> list[Block]:
                                "saving replans at a success cost may still sit on the frontier.")]
     rows = summary["vs_baseline"]
     if not rows:
-        cases = unique((r["task"], r["condition"]) for r in summary["rows"])
+        cases = unique(case_key(r) for r in summary["rows"])
         return blocks + [Block("p", text=f"{baseline} did not run in any of the {len(cases)} case(s), so there is "
                                           "no such table.")]
-    success = {(r["task"], r["condition"], r["method"]): r for r in summary["rows"]}
+    success = {(*case_key(r), r["method"]): r for r in summary["rows"]}
     blocks.append(table(["task", "condition", "method", "success", f"Δ success vs {baseline} [95 % CI]", "replans",
                          "Δ replans %"],
-                        [(r["task"], r["condition"], r["method"],
-                          fmt(success[(r["task"], r["condition"], r["method"])]["success_rate"]),
+                        [(task_cell(r, summary), r["condition"], r["method"],
+                          fmt(success[(*case_key(r), r["method"])]["success_rate"]),
                           fmt_gap(r["d_success"], r["d_success_ci95"]),
-                          fmt(success[(r["task"], r["condition"], r["method"])]["replans_mean"], 1),
+                          fmt(success[(*case_key(r), r["method"])]["replans_mean"], 1),
                           "–" if r["d_replans_pct"] is None or r["d_replans_pct"] != r["d_replans_pct"]
                           else f"{r['d_replans_pct']:+.0f} %") for r in rows]))
     return blocks

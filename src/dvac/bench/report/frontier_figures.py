@@ -19,6 +19,7 @@ import numpy as np
 
 from dvac.bench.analysis.frontier import AXIS_LABELS, is_oracle
 from dvac.bench.analysis.run import Run, unique
+from dvac.bench.analysis.summary import case_key, case_title
 from dvac.bench.report.canvas import new_figure, no_data, plain_log_ticks, safe_name, save
 
 __all__ = ["KIND_COLORS", "kind_color", "place_labels", "frontier_figure", "write_frontier_figures"]
@@ -125,8 +126,7 @@ def _draw_envelope(ax: Any, curve: Mapping[str, Any], color: str) -> None:
 
 def frontier_figure(run: Run, summary: Mapping[str, Any], case: Mapping[str, Any]) -> tuple[Any, list[Any]]:
     """The figure of one case (see the module docstring) and its label artists (every panel's)."""
-    task, condition = case["task"], case["condition"]
-    rows = [r for r in summary["rows"] if (r["task"], r["condition"]) == (task, condition)]
+    rows = [r for r in summary["rows"] if case_key(r) == case_key(case)]
     others = [m for m in unique(r["method"] for r in summary["rows"]) if run.method_kind(m) != "fixed"]
     number = {m: i + 1 for i, m in enumerate(others)}  # the same number for a method in every case
     fig, axes = new_figure(2, 3, width_ratios=[1, 1, 0.62])
@@ -196,11 +196,17 @@ def frontier_figure(run: Run, summary: Mapping[str, Any], case: Mapping[str, Any
     size = 6.5 if len(lines) <= 30 else max(3.5, 6.5 * 30 / len(lines))
     key_ax.text(0.0, 1.0, "\n".join(["key (frontier gap on calls, 95 % CI)", *lines]), va="top", ha="left",
                 fontsize=size, family="monospace", transform=key_ax.transAxes)
-    fig.suptitle(f"{task} / {condition}: success vs cost ({case['n_seeds']} layout seeds)", fontsize=9)
+    fig.suptitle(f"{case_title(case, summary)}: success vs cost ({case['n_seeds']} layout seeds)", fontsize=9)
     labels: list[Any] = []
     for ax, points, texts, colors in pending:
         labels += place_labels(ax, points, texts, colors=colors, fontsize=6.5)
     return fig, labels
+
+
+def frontier_figure_name(case: Mapping[str, Any]) -> str:
+    """The PNG name of a case's frontier figure (with ``__s<train seed>`` for training seeds >= 1)."""
+    seed = int(case.get("train_seed", 0))
+    return f"frontier_{safe_name(case['task'])}__{safe_name(case['condition'])}{f'__s{seed}' if seed else ''}.png"
 
 
 def write_frontier_figures(run: Run, summary: Mapping[str, Any], figures_dir: Path) -> list[tuple[Path, str]]:
@@ -208,9 +214,8 @@ def write_frontier_figures(run: Run, summary: Mapping[str, Any], figures_dir: Pa
     out = []
     for case in summary["frontier"]["cases"]:
         fig, _ = frontier_figure(run, summary, case)
-        name = f"frontier_{safe_name(case['task'])}__{safe_name(case['condition'])}.png"
-        out.append((save(fig, Path(figures_dir) / name),
-                    f"{case['task']} / {case['condition']}: success (Wilson 95 %) against policy calls per episode "
+        out.append((save(fig, Path(figures_dir) / frontier_figure_name(case)),
+                    f"{case_title(case, summary)}: success (Wilson 95 %) against policy calls per episode "
                     "(headline), NFE per episode, calls per 100 control steps and mean N_exec; blue line = the "
                     "fixed-horizon frontier (upper envelope), green line = the random-length null curve; numbers "
                     "are keyed on the right with each method's frontier gap."))

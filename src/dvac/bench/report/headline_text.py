@@ -10,6 +10,7 @@ from typing import Any
 
 from dvac.bench.analysis.frontier import is_oracle
 from dvac.bench.analysis.run import Run, unique
+from dvac.bench.analysis.summary import case_key, case_title
 from dvac.bench.report.render import fmt_p
 
 __all__ = ["SIGNIFICANCE_LEVEL", "PAPER_DEFAULT_ALPHA", "method_label", "primary_dvac", "best_fixed", "headlines",
@@ -57,11 +58,10 @@ def best_fixed(rows: Sequence[Mapping[str, Any]], run: Run) -> Mapping[str, Any]
 def headlines(run: Run, summary: Mapping[str, Any]) -> list[str]:
     """One sentence per task and condition: the headline DVAC method against the best fixed baseline."""
     out = []
-    cells = unique((r["task"], r["condition"]) for r in summary["rows"])
-    for task, condition in cells:
-        rows = [r for r in summary["rows"] if (r["task"], r["condition"]) == (task, condition)]
+    for case in unique(case_key(r) for r in summary["rows"]):
+        rows = [r for r in summary["rows"] if case_key(r) == case]
         by_method = {r["method"]: r for r in rows}
-        head = f"{task} / {condition}: "
+        head = f"{case_title(rows[0], summary)}: "
         primary = primary_dvac(list(by_method), run)
         best = best_fixed(rows, run)
         if primary is None or best is None:
@@ -75,9 +75,8 @@ def headlines(run: Run, summary: Mapping[str, Any]) -> list[str]:
             f"{best['success_rate']:.2f} [{best['success_ci95'][0]:.2f}, {best['success_ci95'][1]:.2f}], "
             f"replans {d['replans_mean']:.1f} vs {best['replans_mean']:.1f}"
         )
-        pair = next((p for p in summary["paired"] if (p["task"], p["condition"], p["dvac_method"],
-                                                       p["baseline_method"]) == (task, condition, primary,
-                                                                                 best["method"])), None)
+        pair = next((p for p in summary["paired"] if (*case_key(p), p["dvac_method"], p["baseline_method"])
+                     == (*case, primary, best["method"])), None)
         if pair is None:
             sentence += "; no shared seeds, so no paired test."
         else:
@@ -151,11 +150,11 @@ def frontier_headlines(summary: Mapping[str, Any]) -> list[str]:
     if not frontier:
         return []
     out = []
-    cases = {(c["task"], c["condition"]): c for c in frontier["cases"]}
-    for task, condition in unique((r["task"], r["condition"]) for r in summary["rows"]):
-        rows = [r for r in summary["rows"] if (r["task"], r["condition"]) == (task, condition)]
-        head = (f"{task} / {condition}, cost frontier (success minus the fixed-horizon frontier at the method's own "
-                f"{frontier['headline_axis']}; paired bootstrap 95 % CI over {cases[(task, condition)]['n_seeds']} "
+    cases = {case_key(c): c for c in frontier["cases"]}
+    for case in unique(case_key(r) for r in summary["rows"]):
+        rows = [r for r in summary["rows"] if case_key(r) == case]
+        head = (f"{case_title(rows[0], summary)}, cost frontier (success minus the fixed-horizon frontier at the "
+                f"method's own {frontier['headline_axis']}; paired bootstrap 95 % CI over {cases[case]['n_seeds']} "
                 f"layout seeds, {frontier['resamples']} resamples): ")
         if not any(r["kind"] == "fixed" for r in rows):
             out.append(head + "no fixed-horizon method finished here, so there is no frontier.")
@@ -167,7 +166,7 @@ def frontier_headlines(summary: Mapping[str, Any]) -> list[str]:
         if cheap:
             text += (f" Cheaper than every fixed horizon (frontier extrapolated at the cheapest's success): "
                      f"{', '.join(cheap)}.")
-        if cases[(task, condition)]["null_model"]:
+        if cases[case]["null_model"]:
             text += " Null model (the random-length curve at the method's own mean N_exec): " + _verdict(
                 [r for r in deployable if r["kind"] != "random"], "null_gap", "the null model") + "."
         else:

@@ -1,12 +1,7 @@
-"""Guards of a run directory: one writer at a time (an advisory lock) and fingerprinted episodes.
+"""Fingerprinted episodes: a resume never passes stale records off as new ones.
 
-**Lock.** ``dvac eval`` and ``dvac bench`` hold ``fcntl.flock(RUN_DIR/.lock)`` for their whole run. A
-second process asking for the same directory is refused at once with one line; the kernel drops the lock
-when its holder exits however it exits (``kill -9`` included), so a dead run never blocks a rerun.
-Advisory: it stops other dvac processes, not other programs, and needs a file system with working
-``flock`` (local disks do; some network file systems do not). Where ``fcntl`` is missing it is a no-op.
-
-**Fingerprints.** Every episode record carries ``fingerprint``: everything that decides its numbers (the
+(The run directory's lock and layout are :mod:`dvac.rundir`'s.) Every episode record carries
+``fingerprint``: everything that decides its numbers (the
 checkpoint's weights hash and config, the chunk policy's settings, task, condition, method and strategy,
 the :class:`~dvac.bench.evaluate.EvalConfig` without ``num_envs``, the environment config, the training
 seed, and the dvac / MetaWorld / MuJoCo / torch / NumPy versions). A resume reuses recorded episodes only
@@ -18,78 +13,31 @@ record is self-describing wherever it is copied.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from dvac.records import canonical_json, file_sha256, first_difference, package_versions
 
 __all__ = [
-    "LOCK_FILE",
     "FINGERPRINT_VERSION",
-    "RunDirLocked",
     "StaleEpisodesError",
-    "lock_run_dir",
     "checkpoint_document",
     "weights_sha256",
     "episode_fingerprint",
     "check_recorded",
 ]
 
-LOCK_FILE = ".lock"
 FINGERPRINT_VERSION = 1
 """Bumped when the fingerprint's content changes (records of another version are not reused)."""
 FINGERPRINT_PACKAGES = ("dvac", "metaworld", "mujoco", "torch", "numpy")
 """Packages whose versions are part of the fingerprint (each can change an episode's numbers)."""
 
 
-class RunDirLocked(RuntimeError):
-    """Another process holds the run directory's lock."""
-
-
 class StaleEpisodesError(ValueError):
     """Recorded episodes were made by something else than what is being run now."""
-
-
-@contextlib.contextmanager
-def lock_run_dir(run_dir: str | os.PathLike) -> Iterator[Path]:
-    """Hold ``RUN_DIR/.lock`` (exclusive, non-blocking ``flock``) for the ``with`` block.
-
-    Creates the directory. Raises ValueError when it cannot be created or written, and
-    :class:`RunDirLocked` (one line, with the holder's pid) when another process holds it.
-    """
-    run_dir = Path(run_dir)
-    path = run_dir / LOCK_FILE
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        handle = open(path, "a+")  # noqa: SIM115 - held for the whole block
-    except OSError as err:
-        raise ValueError(f"run directory {str(run_dir)!r} is not writable: {err.strerror or err}") from err
-    try:
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - not POSIX: no lock
-            yield run_dir
-            return
-        try:
-            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            handle.seek(0)
-            holder = handle.read().strip() or "unknown"
-            raise RunDirLocked(
-                f"run directory {str(run_dir)!r} is in use by another dvac process (pid {holder}, lock {path}); "
-                "wait for it to finish, or use another --run-dir"
-            ) from None
-        handle.seek(0)
-        handle.truncate()
-        handle.write(f"{os.getpid()}\n")
-        handle.flush()
-        yield run_dir
-    finally:
-        handle.close()  # closing the file releases the lock
 
 
 def checkpoint_document(checkpoint: str | os.PathLike) -> dict[str, Any]:
