@@ -40,12 +40,17 @@ def test_smoke_bench_end_to_end(smoke_run, capsys):
     assert fixed4["exec_len_mean"] == 4.0
     assert {p["dvac_method"] for p in summary["paired"]} >= {"dvac-alpha2"}
     manifest = json.loads((smoke_run / "run.json").read_text())
-    assert manifest["status"] == "complete" and manifest["policy_latency_s"] > 0
+    assert manifest["status"] == "complete" and manifest["policy_latency_s"] > 0 and manifest["kind"] == "bench"
+    # the plan is what runs: the -k1 oracle plans the one seed it runs, so a fresh run is complete
+    oracle = next(u for u in manifest["expected_units"] if u["method"].startswith("oracle-hindsight"))
+    assert len(oracle["seeds"]) == 1
     stages = manifest["stage_s"]  # this invocation's wall time per stage (benchmarks/bench_wall.py reads them)
     assert all(stages[s] >= 0 for s in ("data", "train", "eval")) and stages["workers"] == 1
     assert sum(stages[s] for s in ("data", "train", "eval")) <= manifest["wall_time_s"]
     html = (smoke_run / "report.html").read_text()
     md = (smoke_run / "report.md").read_text()
+    planned = sum(len(u["seeds"]) for u in manifest["expected_units"])
+    assert f"Complete run: all {planned} planned episodes finished." in md
     figures = sorted((smoke_run / "figures").glob("*.png"))
     assert figures
     for fig in figures:
@@ -88,6 +93,25 @@ def test_eval_command_and_its_errors(smoke_run, tmp_path, capsys):
     assert main([*args, "--methods", "fixed-32"]) == 2
     err = capsys.readouterr().err
     assert "fixed-32" in err and "chunk size H=16" in err
+    # A rejected command changes nothing of the finished run: every check runs before the plan is written.
+    plan = (out / "run.json").read_bytes()
+    corrupt = tmp_path / "corrupt"
+    corrupt.mkdir()
+    (corrupt / "config.json").write_bytes((ckpt / "config.json").read_bytes())
+    (corrupt / "model.safetensors").write_bytes((ckpt / "model.safetensors").read_bytes()[:100])
+    corrupt_args = [a if a != str(ckpt) else str(corrupt) for a in args]
+    for argv, message in (([*args, "--methods", "fixed-8", "--latency-steps", "20"], "latency must be <= H/2=8"),
+                          ([*args, "--methods", "dvac-alpha2-L20"], "tail L=20 needs 2 <= L <= num_steps=6"),
+                          ([*args, "--methods", "fixed-5", "--latency-steps", "20"], "fixed-5 (latency"),
+                          ([*corrupt_args, "--methods", "fixed-8"], "corrupt checkpoint weights")):
+        assert main(argv) == 2
+        assert message in _one_line(capsys.readouterr().err)
+        assert (out / "run.json").read_bytes() == plan
+    # ... and a directory of another kind of run is refused, not mixed into
+    bench_plan = (smoke_run / "run.json").read_bytes()
+    assert main([*args[:5], "--run-dir", str(smoke_run), *args[7:], "--methods", "fixed-8"]) == 2
+    assert "holds a bench run" in _one_line(capsys.readouterr().err)
+    assert (smoke_run / "run.json").read_bytes() == bench_plan
 
 
 @pytest.mark.parametrize(
@@ -228,12 +252,17 @@ def test_eval_checks_every_argument_before_any_work(tiny_checkpoint, tmp_path, c
     assert not run_dir.exists()  # nothing written, nothing started
 
 
-@pytest.mark.parametrize("extra", [["--workers", "-1"], ["--episodes", "0"], ["--preset", "huge"],
-                                   ["--train-steps", "0"], ["--demos", "0"]])
-def test_bench_checks_its_arguments_before_any_work(tmp_path, capsys, extra):
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--workers", "-1"], "workers"), (["--episodes", "0"], "episodes"), (["--preset", "huge"], "huge"),
+    (["--train-steps", "0"], "train_steps"), (["--demos", "0"], "demos"),
+    (["--methods", "fixed-4", "dvac-alpha2-L12"], "dvac-alpha2-L12 (its tail L=12 needs 2 <= L <= num_steps=6)"),
+    # a latency says which of the preset's methods it excludes, before any data is collected
+    (["--latency-steps", "1"], "2 method(s) cannot run with chunk size H=16, num_steps=6, latency_steps=1: fixed-16"),
+])
+def test_bench_checks_its_arguments_before_any_work(tmp_path, capsys, extra, message):
     run_dir = tmp_path / "run"
     assert main(["bench", "--preset", "smoke", "--run-dir", str(run_dir), "--no-progress", *extra]) == 2
-    _one_line(capsys.readouterr().err)
+    assert message in _one_line(capsys.readouterr().err)
     assert not run_dir.exists()
 
 

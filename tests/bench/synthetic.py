@@ -71,6 +71,7 @@ def write_synthetic_run(
     policy_latency_s: float = 0.02,
     control_period_s: float = 0.0125,
     seed: int = 0,
+    train_seeds: Sequence[int] = (0,),
 ) -> Path:
     """Write a fake but internally consistent run directory (format_version 1).
 
@@ -83,7 +84,8 @@ def write_synthetic_run(
     them leaves every other method's episodes unchanged). Success is Bernoulli with a probability that falls with the mean executed length
     during OPERATING calls. ``steps_to_success`` is the end of the last OPERATING segment plus a few
     steps; successful episodes stop 3 steps after it, failures run ``max_steps``. A unit's episode file
-    is replaced if it exists.
+    is replaced if it exists. With several ``train_seeds`` every (task, condition, method) has one unit per
+    training seed, on the same layouts, with its own success draws (as if each seed's policy differed).
 
     Returns:
         The run directory path.
@@ -98,57 +100,60 @@ def write_synthetic_run(
     units = []
     for t_index, task in enumerate(tasks):
         for c_index, condition in enumerate(conditions):
-            for m_index, (method, strategy) in enumerate(methods.items()):
-                units.append({"task": task, "condition": condition, "method": method, "seeds": seeds})
-                records = []
-                for episode_seed in seeds:
-                    world = np.random.default_rng([seed, t_index, c_index, episode_seed])
-                    phases = _synthetic_phases(world, max_steps)
-                    scale = 10.0 ** world.uniform(-3.5, -2.0)
-                    noise = world.normal(size=(max_steps, chunk_size))
-                    future = np.minimum(np.arange(max_steps)[:, None] + np.arange(chunk_size)[None, :], max_steps - 1)
-                    field_v = scale * (1 + 9.0 * phases[future]) * (1 + 0.05 * np.arange(chunk_size)) * np.exp(0.3 * noise)
-                    if strategy["kind"] == "dvac":
-                        rule = DVAC(**ReplaySettings.from_mapping(strategy).rule_kwargs(), num_envs=1)
-                    lengths = np.random.default_rng([seed, t_index, c_index, episode_seed, m_index, 2])
-                    calls = []  # (step, n_exec, tau, variance) per policy call
-                    step = 0
-                    while step < max_steps:  # execute over the full horizon, truncate once the outcome is known
-                        variance = field_v[step]
+            for train_seed in train_seeds:
+                draws = [train_seed] if train_seed else []
+                for m_index, (method, strategy) in enumerate(methods.items()):
+                    units.append({"task": task, "condition": condition, "method": method, "seeds": seeds,
+                                  "train_seed": train_seed})
+                    records = []
+                    for episode_seed in seeds:
+                        world = np.random.default_rng([seed, t_index, c_index, episode_seed])
+                        phases = _synthetic_phases(world, max_steps)
+                        scale = 10.0 ** world.uniform(-3.5, -2.0)
+                        noise = world.normal(size=(max_steps, chunk_size))
+                        future = np.minimum(np.arange(max_steps)[:, None] + np.arange(chunk_size)[None, :], max_steps - 1)
+                        field_v = scale * (1 + 9.0 * phases[future]) * (1 + 0.05 * np.arange(chunk_size)) * np.exp(0.3 * noise)
                         if strategy["kind"] == "dvac":
-                            decision = rule.decide_detailed(variance[None, :])
-                            n, tau = int(decision.n_exec[0]), float(decision.tau[0])
-                        elif strategy["kind"] == "random":
-                            n, tau = int(lengths.integers(strategy["n_min"], strategy["n_max"] + 1)), None
-                        elif strategy["kind"] == "oracle-phase":
-                            n = strategy["short"] if phases[step] else strategy["long"]
-                            upcoming = np.flatnonzero(phases[step : step + n])  # stop before OPERATING begins
-                            n, tau = (int(upcoming[0]) if upcoming.size and upcoming[0] > 0 else n), None
-                        else:
-                            n, tau = int(strategy["n"]), None
-                        calls.append((step, n, tau, variance))
-                        step += n
-                    operating_calls = [n for s, n, _, _ in calls if phases[s] == 1]
-                    mean_operating_len = float(np.mean(operating_calls)) if operating_calls else 1.0
-                    p_success = 0.95 - 0.5 * (mean_operating_len - 1) / max(chunk_size - 1, 1)
-                    outcome = np.random.default_rng([seed, t_index, c_index, episode_seed, m_index, 1])
-                    success = bool(outcome.random() < p_success)
-                    last_op = int(np.flatnonzero(phases)[-1]) if phases.any() else max_steps // 2
-                    steps_to_success = min(max_steps - 1, last_op + 1 + int(outcome.integers(0, 5))) if success else None
-                    steps = min(max_steps, steps_to_success + 3) if success else max_steps
-                    calls = [c for c in calls if c[0] < steps]
-                    records.append(episode_record(
-                        task=task, condition=condition, method=method, strategy=strategy, seed=episode_seed,
-                        success=success, steps=steps, steps_to_success=steps_to_success, policy_calls=len(calls),
-                        nfe=len(calls) * num_steps, exec_lengths=[min(n, steps - s) for s, n, _, _ in calls],
-                        inference_time_s=round(len(calls) * policy_latency_s * float(outcome.uniform(0.9, 1.1)), 6),
-                        sim_time_s=round(steps * 0.003, 6), chunk_size=chunk_size, operating=phases[:steps],
-                        trace=[trace_entry(step=s, n_exec=n, tau=tau, v_total=float(v.sum()), variance=v)
-                               for s, n, tau, v in calls],
-                    ))
-                path = episodes_path(run_dir, UnitKey(task, condition, method))
-                path.unlink(missing_ok=True)  # write_episodes appends: start the unit's file afresh
-                write_episodes(path, records)
+                            rule = DVAC(**ReplaySettings.from_mapping(strategy).rule_kwargs(), num_envs=1)
+                        lengths = np.random.default_rng([seed, t_index, c_index, episode_seed, m_index, 2])
+                        calls = []  # (step, n_exec, tau, variance) per policy call
+                        step = 0
+                        while step < max_steps:  # execute over the full horizon, truncate once the outcome is known
+                            variance = field_v[step]
+                            if strategy["kind"] == "dvac":
+                                decision = rule.decide_detailed(variance[None, :])
+                                n, tau = int(decision.n_exec[0]), float(decision.tau[0])
+                            elif strategy["kind"] == "random":
+                                n, tau = int(lengths.integers(strategy["n_min"], strategy["n_max"] + 1)), None
+                            elif strategy["kind"] == "oracle-phase":
+                                n = strategy["short"] if phases[step] else strategy["long"]
+                                upcoming = np.flatnonzero(phases[step : step + n])  # stop before OPERATING begins
+                                n, tau = (int(upcoming[0]) if upcoming.size and upcoming[0] > 0 else n), None
+                            else:
+                                n, tau = int(strategy["n"]), None
+                            calls.append((step, n, tau, variance))
+                            step += n
+                        operating_calls = [n for s, n, _, _ in calls if phases[s] == 1]
+                        mean_operating_len = float(np.mean(operating_calls)) if operating_calls else 1.0
+                        p_success = 0.95 - 0.5 * (mean_operating_len - 1) / max(chunk_size - 1, 1)
+                        outcome = np.random.default_rng([seed, t_index, c_index, episode_seed, m_index, 1, *draws])
+                        success = bool(outcome.random() < p_success)
+                        last_op = int(np.flatnonzero(phases)[-1]) if phases.any() else max_steps // 2
+                        steps_to_success = min(max_steps - 1, last_op + 1 + int(outcome.integers(0, 5))) if success else None
+                        steps = min(max_steps, steps_to_success + 3) if success else max_steps
+                        calls = [c for c in calls if c[0] < steps]
+                        records.append(episode_record(
+                            task=task, condition=condition, method=method, strategy=strategy, seed=episode_seed,
+                            success=success, steps=steps, steps_to_success=steps_to_success, policy_calls=len(calls),
+                            nfe=len(calls) * num_steps, exec_lengths=[min(n, steps - s) for s, n, _, _ in calls],
+                            inference_time_s=round(len(calls) * policy_latency_s * float(outcome.uniform(0.9, 1.1)), 6),
+                            sim_time_s=round(steps * 0.003, 6), chunk_size=chunk_size, operating=phases[:steps],
+                            trace=[trace_entry(step=s, n_exec=n, tau=tau, v_total=float(v.sum()), variance=v)
+                                   for s, n, tau, v in calls],
+                        ))
+                    path = episodes_path(run_dir, UnitKey(task, condition, method, train_seed))
+                    path.unlink(missing_ok=True)  # write_episodes appends: start the unit's file afresh
+                    write_episodes(path, records)
     atomic_write_json(run_dir / "run.json", {
         "format_version": FORMAT_VERSION,
         "preset": "synthetic",

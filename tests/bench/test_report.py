@@ -339,3 +339,43 @@ def test_empty_panels_say_no_data(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     F._fig_future({"pooled": {"k": [0, 1], "r_phase": [None, None], "r_change": [None, None]}, "per_task": {}},
                   tmp_path / "c.png")
     assert marked == ["no data"]
+
+
+def test_every_training_seed_is_analysed_and_reported(tmp_path: Path) -> None:
+    """A run with two training seeds: each seed's units load, summarise and report, per seed and pooled."""
+    run_dir = write_synthetic_run(tmp_path / "run", tasks=("t",), methods=METHODS, episodes_per_unit=4,
+                                  chunk_size=8, max_steps=40, train_seeds=(0, 1))
+    assert (run_dir / "episodes" / "t__clean__fixed-8__s1.jsonl").is_file()
+    run = A.load_run(run_dir)
+    assert run.complete and not run.notes and run.train_seeds == [0, 1]
+    assert len(run.all_episodes) == 2 * len(METHODS) * 4
+    paths = R.build_report(run_dir)
+    summary = json.loads(paths.summary.read_text())
+    assert summary["train_seeds"] == [0, 1]
+    assert sorted((r["method"], r["train_seed"], r["episodes"]) for r in summary["rows"]) == sorted(
+        (m, s, 4) for m in METHODS for s in (0, 1))
+    assert [(c["task"], c["train_seed"]) for c in summary["frontier"]["cases"]] == [("t", 0), ("t", 1)]
+    pooled = {r["method"]: r for r in summary["pooled_over_train_seeds"]}
+    assert set(pooled) == set(METHODS)
+    for method, row in pooled.items():
+        per_seed = [r for r in summary["rows"] if r["method"] == method]
+        assert row["episodes"] == 8 and row["train_seeds"] == [0, 1]
+        successes = sum(round(r["success_rate"] * r["episodes"]) for r in per_seed)
+        assert row["success_rate"] == pytest.approx(successes / 8)
+    markdown = paths.markdown.read_text()
+    assert "Complete run: all 32 planned episodes finished." in markdown
+    assert "t / clean / train seed 1" in markdown and "Pooled over the training seeds [0, 1]" in markdown
+    assert (run_dir / "figures" / "frontier_t__clean__s1.png").is_file()
+
+
+def test_a_case_made_from_two_checkpoints_is_refused(tmp_path: Path) -> None:
+    run_dir = write_synthetic_run(tmp_path / "run", tasks=("t",), methods=METHODS, episodes_per_unit=2,
+                                  chunk_size=8, max_steps=40)
+    for name, weights in (("fixed-4", "a" * 64), ("fixed-8", "b" * 64)):
+        path = run_dir / "episodes" / f"t__clean__{name}.jsonl"
+        records = [json.loads(line) for line in path.read_text().splitlines()]
+        path.write_text("".join(json.dumps({**r, "fingerprint": {"weights_sha256": weights, "train_seed": 0}}) + "\n"
+                                for r in records))
+    with pytest.raises(ValueError, match=r"mixes checkpoints: t__clean__fixed-4.jsonl was made with weights "
+                                         r"aaaaaaaaaaaa\.\.\., t__clean__fixed-8.jsonl with bbbbbbbbbbbb"):
+        A.load_run(run_dir)

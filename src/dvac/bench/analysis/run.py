@@ -27,6 +27,26 @@ __all__ = [
 ]
 
 
+def _number(record: Any, name: str, kind: type, where: str) -> Any:
+    """``record[name]`` as an int or float; ValueError naming the place and the field when it is not one."""
+    if not isinstance(record, Mapping) or name not in record:
+        raise ValueError(f"{where}: lacks field {name!r}")
+    value = record[name]
+    ok = isinstance(value, int) if kind is int else isinstance(value, int | float)
+    if isinstance(value, bool) or not ok:
+        raise ValueError(f"{where}: field {name!r} must be {'an integer' if kind is int else 'a number'}, "
+                         f"got {name}={value!r}")
+    return kind(value)
+
+
+def _integers(record: Mapping[str, Any], name: str, where: str) -> np.ndarray:
+    """``record[name]`` as an int64 (n,) array; ValueError naming the place and the field otherwise."""
+    values = record[name]
+    if not isinstance(values, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        raise ValueError(f"{where}: field {name!r} must be a list of integers, got {str(values)[:40]}")
+    return np.asarray(values, dtype=np.int64).reshape(-1)
+
+
 @dataclass(frozen=True, eq=False)
 class Episode:
     """One finished episode, parsed and validated from a JSONL line.
@@ -105,13 +125,13 @@ class Episode:
         if not isinstance(kind, str) or not kind:
             raise ValueError(f"{where}: strategy must be an object with a non-empty string kind "
                              f"(e.g. 'fixed' or 'dvac'), got {strategy!r}")
-        steps = int(record["steps"])
-        horizon = int(record["chunk_size"])
+        steps = _number(record, "steps", int, where)
+        horizon = _number(record, "chunk_size", int, where)
         if steps < 0:
             raise ValueError(f"{where}: steps must be >= 0, got steps={steps}")
         if horizon < 1:
             raise ValueError(f"{where}: chunk_size must be >= 1, got chunk_size={horizon}")
-        operating = np.asarray(record["operating"], dtype=np.int8).reshape(-1)
+        operating = _integers(record, "operating", where).astype(np.int8)
         if operating.shape[0] != steps:
             raise ValueError(f"{where}: operating must have one label per step ({steps}), got {operating.shape[0]}")
         if operating.size and not np.all((operating == 0) | (operating == 1)):
@@ -120,12 +140,16 @@ class Episode:
         if not isinstance(trace, list):
             raise ValueError(f"{where}: trace must be a list, got {type(trace).__name__}")
         calls = len(trace)
-        call_steps = np.fromiter((int(c["step"]) for c in trace), dtype=np.int64, count=calls)
-        n_exec = np.fromiter((int(c["n_exec"]) for c in trace), dtype=np.int64, count=calls)
+        call_steps = np.fromiter((_number(c, "step", int, f"{where} trace[{i}]") for i, c in enumerate(trace)),
+                                 dtype=np.int64, count=calls)
+        n_exec = np.fromiter((_number(c, "n_exec", int, f"{where} trace[{i}]") for i, c in enumerate(trace)),
+                             dtype=np.int64, count=calls)
         tau = np.fromiter(
-            (math.nan if c.get("tau") is None else float(c["tau"]) for c in trace), dtype=np.float64, count=calls
+            (math.nan if c.get("tau") is None else _number(c, "tau", float, f"{where} trace[{i}]")
+             for i, c in enumerate(trace)), dtype=np.float64, count=calls
         )
-        v_total = np.fromiter((float(c["v_total"]) for c in trace), dtype=np.float64, count=calls)
+        v_total = np.fromiter((_number(c, "v_total", float, f"{where} trace[{i}]") for i, c in enumerate(trace)),
+                              dtype=np.float64, count=calls)
         variance = np.zeros((0, horizon))
         if calls:
             lengths = {len(c["variance"]) for c in trace}
@@ -142,15 +166,16 @@ class Episode:
             method=str(record["method"]),
             train_seed=int(train_seed),
             strategy=dict(strategy),
-            seed=int(record["seed"]),
+            seed=_number(record, "seed", int, where),
             success=bool(record["success"]),
             steps=steps,
-            steps_to_success=None if record["steps_to_success"] is None else int(record["steps_to_success"]),
-            policy_calls=int(record["policy_calls"]),
-            nfe=int(record["nfe"]),
-            exec_lengths=np.asarray(record["exec_lengths"], dtype=np.int64).reshape(-1),
-            inference_time_s=float(record["inference_time_s"]),
-            sim_time_s=float(record["sim_time_s"]),
+            steps_to_success=None if record["steps_to_success"] is None else _number(record, "steps_to_success", int,
+                                                                                     where),
+            policy_calls=_number(record, "policy_calls", int, where),
+            nfe=_number(record, "nfe", int, where),
+            exec_lengths=_integers(record, "exec_lengths", where),
+            inference_time_s=_number(record, "inference_time_s", float, where),
+            sim_time_s=_number(record, "sim_time_s", float, where),
             chunk_size=horizon,
             operating=operating,
             call_steps=call_steps,
@@ -247,6 +272,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
     files = _unit_files(run_dir, expected, notes)
     planned_seeds = {unit.key: set(unit.seeds) for unit in expected}
     episodes: dict[UnitKey, tuple[Episode, ...]] = {}
+    weights: dict[tuple[str, str, int], dict[str, str]] = {}  # case -> weights hash -> first file holding it
     for key, path in files.items():
         if path is None:
             episodes[key] = ()
@@ -257,6 +283,9 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
 
         for lineno, record in enumerate(read_jsonl(path, on_torn=note_torn), start=1):
             episode = Episode.from_record(record, where=f"{path}:{lineno}", train_seed=key.train_seed)
+            fingerprint = record.get("fingerprint")
+            if isinstance(fingerprint, Mapping) and fingerprint.get("weights_sha256"):
+                weights.setdefault(key.case, {}).setdefault(str(fingerprint["weights_sha256"]), path.name)
             if episode.key != key:
                 raise ValueError(f"{path}:{lineno}: record is for {tuple(episode.key)}, but the file is for {tuple(key)}")
             if episode.seed in by_seed:
@@ -271,6 +300,7 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
                 del by_seed[seed]
         episodes[key] = tuple(by_seed[s] for s in sorted(by_seed))
 
+    _check_one_policy_per_case(weights)
     missing = []
     for unit in expected:
         found = {ep.seed for ep in episodes.get(unit.key, ())}
@@ -295,6 +325,18 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
         missing=tuple(missing),
         notes=tuple(notes),
     )
+
+
+def _check_one_policy_per_case(weights: Mapping[tuple[str, str, int], Mapping[str, str]]) -> None:
+    """Refuse a case whose units were made by different checkpoints: its methods would be compared across
+    policies (a frontier of one policy's fixed horizons against another policy's rule) without a word."""
+    for (task, condition, train_seed), hashes in weights.items():
+        if len(hashes) > 1:
+            (first, a), (second, b) = list(hashes.items())[:2]
+            raise ValueError(
+                f"case task={task!r}, condition={condition!r}, train_seed={train_seed} mixes checkpoints: {a} was "
+                f"made with weights {first[:12]}..., {b} with {second[:12]}...; its methods cannot be compared. "
+                "Re-run the odd unit (dvac eval --redo) or give each checkpoint its own run directory")
 
 
 def _unit_files(run_dir: Path, expected: Sequence[PlannedUnit], notes: list[str]) -> dict[UnitKey, Path | None]:
