@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dvac._oserror import naming_the_file
 from dvac.bench.envs import ACTION_DIM, OBSERVATION_DIM
 from dvac.bench.phases import smooth_phase_labels
 
@@ -311,17 +312,23 @@ def _fixed_size_column(table, name: str, width: int, data_path: Path) -> np.ndar
 
 
 def _write_dataset_atomically(out_dir: Path, table, meta: dict, *, overwrite: bool) -> None:
-    """Write into a temporary sibling directory, then rename it to ``out_dir``."""
+    """Write into a temporary sibling directory, then rename it to ``out_dir``.
+
+    A failed write (a full disk) raises an OSError naming the dataset file it was writing (the one in
+    ``out_dir``, not the temporary directory, which is removed) and leaves nothing behind.
+    """
     import pyarrow.parquet as pq
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
-        pq.write_table(table, tmp / DATA_FILE)
+        with naming_the_file(out_dir / DATA_FILE):
+            pq.write_table(table, tmp / DATA_FILE)
         meta = {**meta, "checksum": {"sha256": _sha256_file(tmp / DATA_FILE), "file": DATA_FILE}}
         meta_tmp = tmp / f"{META_FILE}.tmp"
-        meta_tmp.write_text(json.dumps(meta, indent=2) + "\n")
+        with naming_the_file(out_dir / META_FILE):
+            meta_tmp.write_text(json.dumps(meta, indent=2) + "\n")
         os.replace(meta_tmp, tmp / META_FILE)
         if out_dir.exists() and any(out_dir.iterdir()):
             if not overwrite:  # pragma: no cover - collect() checked this before collecting

@@ -3,16 +3,20 @@
 A checkpoint is a directory holding ``model.safetensors`` (the weights and normalization buffers)
 and ``config.json`` (the format tag, the :class:`PolicyConfig` and the training data's task names),
 each written atomically; ``config.json`` goes last, so its presence means the weights are complete.
+A failed write (a full disk) raises an OSError naming the file, never a half-written checkpoint.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import os
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from dvac._oserror import naming_the_file
 from dvac.bench.policy.config import PolicyConfig
 from dvac.bench.policy.network import FlowPolicy
 from dvac.records import atomic_write
@@ -52,9 +56,10 @@ def save_checkpoint(
 
     Returns:
         The checkpoint directory.
-    """
-    from safetensors.torch import save_file
 
+    Raises:
+        OSError: a file could not be written (a full disk, no permission); it names the file.
+    """
     if not isinstance(model, FlowPolicy):
         raise ValueError(f"model must be a FlowPolicy, got {type(model).__name__}")
     if config != model.config:
@@ -72,16 +77,40 @@ def save_checkpoint(
     tensors = {
         name: tensor.detach().cpu().contiguous() for name, tensor in model.state_dict().items()
     }
-    atomic_write(
-        directory / CHECKPOINT_WEIGHTS_FILE,
-        lambda temp: save_file(tensors, str(temp), metadata={"format": _CHECKPOINT_FORMAT}),
-    )
+    weights_path = directory / CHECKPOINT_WEIGHTS_FILE
+    with naming_the_file(weights_path):
+        atomic_write(weights_path, lambda temp: _save_weights(tensors, temp, weights_path))
     document = {"format": _CHECKPOINT_FORMAT, "policy_config": config.to_dict(), "tasks": tasks}
-    atomic_write(
-        directory / CHECKPOINT_CONFIG_FILE,
-        lambda temp: temp.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n"),
-    )
+    config_path = directory / CHECKPOINT_CONFIG_FILE
+    with naming_the_file(config_path):
+        atomic_write(
+            config_path,
+            lambda temp: temp.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n"),
+        )
     return directory
+
+
+_OS_ERROR_CODE = re.compile(r"\(os error (\d+)\)|\bcode: (\d+)")
+"""The system's error number in a safetensors message: "... (os error 28)" (as safetensors 0.8 words it)
+or "Os { code: 28, ... }" (Rust's Debug form of the same error)."""
+
+
+def _save_weights(tensors: dict[str, Any], temp: Path, weights_path: Path) -> None:
+    """``safetensors.torch.save_file`` into ``temp``; a failure is an OSError naming ``weights_path``.
+
+    safetensors raises ``SafetensorError``, which is not an OSError, even for a full disk: the command
+    line would print a traceback. Its errno is parsed from the message (EIO where it holds none).
+    """
+    from safetensors import SafetensorError
+    from safetensors.torch import save_file
+
+    try:
+        save_file(tensors, str(temp), metadata={"format": _CHECKPOINT_FORMAT})
+    except SafetensorError as error:
+        found = _OS_ERROR_CODE.search(str(error))
+        code = int(found.group(1) or found.group(2)) if found else None
+        reason = os.strerror(code) if code is not None else str(error)
+        raise OSError(code if code is not None else errno.EIO, reason, str(weights_path)) from error
 
 
 def _checkpoint_paths(path: str | os.PathLike) -> tuple[Path, Path, Path]:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from dvac._oserror import naming_the_file
 from dvac.bench.analysis import (
     ANALYSIS_FILE,
     DEFAULT_LATENCY_S,
@@ -84,6 +85,7 @@ def build_report(run_dir: str | os.PathLike[str], *, latency_s: float = DEFAULT_
     Raises:
         FileNotFoundError: no such run directory (or no ``run.json``).
         ValueError: the run has no finished episode (nothing to report), or is malformed.
+        OSError: a file could not be written (a full disk); it names the file (a figure: its directory).
     """
     run = load_run(run_dir)
     if not run.all_episodes:
@@ -91,14 +93,23 @@ def build_report(run_dir: str | os.PathLike[str], *, latency_s: float = DEFAULT_
         raise ValueError(f"nothing to report: the run at {str(run.run_dir)!r} has no finished episodes "
                          f"({planned} planned); run the evaluation first")
     summary = summarize(run)
-    summary_path = atomic_write_json(run.run_dir / SUMMARY_FILE, summary)
-    analysis = analyze(run, latency_s=latency_s)
+    # A failed write (a full disk) names the file it was writing; for the figures, their directory.
+    summary_path = run.run_dir / SUMMARY_FILE
+    with naming_the_file(summary_path):
+        atomic_write_json(summary_path, summary)
     analysis_path = run.run_dir / ANALYSIS_FILE
-    figures = write_figures(run, summary, analysis, run.run_dir / "figures")
+    with naming_the_file(analysis_path):
+        analysis = analyze(run, latency_s=latency_s)
+    figures_dir = run.run_dir / "figures"
+    with naming_the_file(figures_dir):
+        figures = write_figures(run, summary, analysis, figures_dir)
 
     blocks = _document(run, summary, analysis, figures, latency_s)
-    md_path = atomic_write_text(run.run_dir / "report.md", render_markdown(blocks, run.run_dir))
-    html_path = atomic_write_text(run.run_dir / "report.html", render_html(blocks, f"dvac report: {run.run_dir.name}"))
+    md_path, html_path = run.run_dir / "report.md", run.run_dir / "report.html"
+    with naming_the_file(md_path):
+        atomic_write_text(md_path, render_markdown(blocks, run.run_dir))
+    with naming_the_file(html_path):
+        atomic_write_text(html_path, render_html(blocks, f"dvac report: {run.run_dir.name}"))
     return ReportPaths(summary_path, analysis_path, md_path, html_path, tuple(p for p, _ in figures))
 
 

@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
+from dvac._oserror import naming_the_file
 from dvac.bench.policy import (
     FlowPolicy,
     PolicyConfig,
@@ -284,10 +285,9 @@ def train(
         document["weak_checkpoint"] = {
             "dir": WEAK_CHECKPOINT_DIR, "steps": weak_checkpoint_steps(train_config)
         }
-    atomic_write(
-        out_dir / TRAIN_RESULT_FILE,
-        lambda temp: temp.write_text(json.dumps(document, indent=2) + "\n"),
-    )
+    result_path = out_dir / TRAIN_RESULT_FILE
+    with naming_the_file(result_path):  # a full disk names the file (save_checkpoint names its own)
+        atomic_write(result_path, lambda temp: temp.write_text(json.dumps(document, indent=2) + "\n"))
     return result
 
 

@@ -1,0 +1,263 @@
+"""Failed writes and malformed inputs raise errors that name the file (and the line and field), and leave
+nothing behind.
+
+A full disk is simulated without root: the writer is replaced by one that raises what the real one raises
+on ENOSPC (an OSError without a filename; safetensors: a ``SafetensorError`` that is not an OSError), or a
+subprocess runs under a file-size limit (``RLIMIT_FSIZE``), where a real write fails with EFBIG.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from dvac._oserror import naming_the_file
+
+ENOSPC_TEXT = os.strerror(errno.ENOSPC)  # "No space left on device"
+SRC = Path(__file__).resolve().parents[2] / "src"
+
+
+def _listing(directory: Path) -> list[str]:
+    return sorted(str(p.relative_to(directory)) for p in directory.rglob("*"))
+
+
+# -- the helper ---------------------------------------------------------------------------------
+
+
+def test_naming_the_file_adds_the_path_to_an_os_error_without_one(tmp_path):
+    target = tmp_path / "out.bin"
+    with pytest.raises(OSError) as caught, naming_the_file(target):
+        raise OSError(errno.ENOSPC, ENOSPC_TEXT)
+    assert (caught.value.errno, caught.value.strerror, caught.value.filename) == (errno.ENOSPC, ENOSPC_TEXT,
+                                                                                 str(target))
+    assert isinstance(caught.value.__cause__, OSError) and caught.value.__cause__.filename is None
+    with pytest.raises(FileNotFoundError) as caught, naming_the_file(target):  # the errno keeps its subclass
+        raise OSError(errno.ENOENT, "No such file or directory")
+    assert caught.value.filename == str(target)
+
+
+def test_naming_the_file_keeps_a_named_error_and_dvac_s_own_messages(tmp_path):
+    with pytest.raises(OSError) as caught, naming_the_file(tmp_path / "other"):
+        raise PermissionError(errno.EACCES, "Permission denied", "/somewhere/else")
+    assert caught.value.filename == "/somewhere/else"
+    with pytest.raises(FileNotFoundError) as caught, naming_the_file(tmp_path / "other"):
+        raise FileNotFoundError("no dataset directory at x")  # errno None: the CLI prints it as is
+    assert caught.value.errno is None and caught.value.filename is None
+    assert str(caught.value) == "no dataset directory at x"
+
+
+# -- checkpoints ----------------------------------------------------------------------------------
+
+
+def _tiny_model():
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("safetensors")
+    from dvac.bench.policy import FlowPolicy, PolicyConfig
+
+    torch.manual_seed(0)
+    config = PolicyConfig(obs_dim=3, action_dim=2, chunk_size=4, width=16, depth=1, num_heads=2)
+    return FlowPolicy(config), config
+
+
+@pytest.mark.parametrize(
+    ("message", "code"),
+    [("Error while serializing: I/O error: No space left on device (os error 28)", errno.ENOSPC),
+     ('Error while serializing: IoError(Os { code: 28, kind: StorageFull, message: "No space left on device" })',
+      errno.ENOSPC),
+     ("Error while serializing: No space left on device", errno.EIO)],
+    ids=["safetensors-0.5+", "older-safetensors", "no-errno"],
+)
+def test_a_full_disk_while_saving_weights_is_an_os_error_naming_the_file(tmp_path, monkeypatch, message, code):
+    model, config = _tiny_model()
+    import safetensors.torch
+    from safetensors import SafetensorError
+
+    from dvac.bench.policy import save_checkpoint
+
+    def full_disk(tensors, filename, metadata=None):
+        Path(filename).write_bytes(b"\0" * 100)  # a part of the file, as a real full disk leaves
+        raise SafetensorError(message)
+
+    monkeypatch.setattr(safetensors.torch, "save_file", full_disk)
+    out = tmp_path / "ckpt"
+    with pytest.raises(OSError) as caught:
+        save_checkpoint(model, config, out)
+    assert caught.value.errno == code
+    assert caught.value.filename == str(out / "model.safetensors")
+    assert (ENOSPC_TEXT if code == errno.ENOSPC else message) == caught.value.strerror
+    assert _listing(out) == []  # neither a temporary file nor a config.json that would vouch for the weights
+
+
+def test_a_full_disk_while_saving_the_checkpoint_config_names_it(tmp_path, monkeypatch):
+    model, config = _tiny_model()
+    from dvac.bench.policy import save_checkpoint
+
+    real_write_text = Path.write_text
+
+    def full_disk(self, data, *args, **kwargs):
+        if self.name.startswith(".config.json."):
+            real_write_text(self, data[:10], *args, **kwargs)
+            raise OSError(errno.ENOSPC, ENOSPC_TEXT)
+        return real_write_text(self, data, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    out = tmp_path / "ckpt"
+    with pytest.raises(OSError) as caught:
+        save_checkpoint(model, config, out)
+    assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(out / "config.json"))
+    assert _listing(out) == ["model.safetensors"]  # no config.json: not a checkpoint anyone loads
+
+
+def test_a_real_write_failure_of_safetensors_is_an_os_error(tmp_path):
+    """The real library's message (not a hand-written one): a file-size limit makes its write fail."""
+    pytest.importorskip("safetensors")
+    pytest.importorskip("torch")
+    pytest.importorskip("resource")  # POSIX only
+    script = textwrap.dedent("""
+        import resource, sys
+        import torch
+        from dvac.bench.policy import FlowPolicy, PolicyConfig, save_checkpoint
+        config = PolicyConfig(obs_dim=3, action_dim=2, chunk_size=4, width=64, depth=2, num_heads=2)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (16384, 16384))  # the weights are larger
+        try:
+            save_checkpoint(FlowPolicy(config), config, sys.argv[1])
+        except OSError as err:
+            print(err.errno, err.filename, err.strerror, sep="|")
+    """)
+    out = tmp_path / "ckpt"
+    done = subprocess.run([sys.executable, "-c", script, str(out)], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(SRC), "PYTHONDONTWRITEBYTECODE": "1"})
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == f"{errno.EFBIG}|{out / 'model.safetensors'}|{os.strerror(errno.EFBIG)}"
+    assert _listing(out) == []
+
+
+def test_a_full_disk_while_writing_train_result_names_it(tmp_path, monkeypatch):
+    model, config = _tiny_model()
+    import numpy as np
+
+    import dvac.bench.train.loop as loop
+    from dvac.bench.data import Dataset
+    from dvac.bench.train import TRAIN_RESULT_FILE, TrainConfig, train
+    from dvac.records import atomic_write
+
+    def full_disk(path, write):
+        if Path(path).name == TRAIN_RESULT_FILE:
+            raise OSError(errno.ENOSPC, ENOSPC_TEXT)
+        return atomic_write(path, write)
+
+    monkeypatch.setattr(loop, "atomic_write", full_disk)
+    frames = 12
+    dataset = Dataset(observations=np.random.default_rng(0).normal(size=(frames, 3)).astype(np.float32),
+                      actions=np.random.default_rng(1).normal(size=(frames, 2)).astype(np.float32),
+                      episode_index=np.zeros(frames, dtype=np.int64), frame_index=np.arange(frames, dtype=np.int64),
+                      task_index=np.zeros(frames, dtype=np.int64), tasks=("toy",))
+    out = tmp_path / "run"
+    with pytest.raises(OSError) as caught:
+        train(dataset, config, TrainConfig(steps=2, batch_size=8, warmup_steps=0, log_every=1, num_threads=1), out,
+              progress=False)
+    assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(out / TRAIN_RESULT_FILE))
+    assert TRAIN_RESULT_FILE not in _listing(out)  # the run stays unfinished: a rerun trains again
+
+
+# -- datasets -------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def table():
+    pa = pytest.importorskip("pyarrow")
+    return pa.table({"episode_index": [0, 0], "frame_index": [0, 1]})
+
+
+def test_a_full_disk_while_writing_the_parquet_file_names_the_dataset_file(tmp_path, monkeypatch, table):
+    import pyarrow.parquet as pq
+
+    from dvac.bench.data.storage import _write_dataset_atomically
+
+    real_write_table = pq.write_table
+
+    def full_disk(data, where, **kwargs):
+        real_write_table(data, where, **kwargs)  # the file exists, as a real full disk leaves it
+        raise OSError(errno.ENOSPC, ENOSPC_TEXT)
+
+    monkeypatch.setattr(pq, "write_table", full_disk)
+    out = tmp_path / "data" / "reach-v3"
+    with pytest.raises(OSError) as caught:
+        _write_dataset_atomically(out, table, {"format": "x"}, overwrite=False)
+    assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(out / "data.parquet"))
+    assert _listing(tmp_path / "data") == []  # the temporary directory is gone
+
+
+def test_a_full_disk_while_writing_meta_json_names_it(tmp_path, monkeypatch, table):
+    from dvac.bench.data.storage import _write_dataset_atomically
+
+    real_write_text = Path.write_text
+
+    def full_disk(self, data, *args, **kwargs):
+        if self.name == "meta.json.tmp":
+            real_write_text(self, data[:5], *args, **kwargs)
+            raise OSError(errno.ENOSPC, ENOSPC_TEXT)
+        return real_write_text(self, data, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    out = tmp_path / "data" / "reach-v3"
+    with pytest.raises(OSError) as caught:
+        _write_dataset_atomically(out, table, {"format": "x"}, overwrite=False)
+    assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(out / "meta.json"))
+    assert _listing(tmp_path / "data") == []
+
+
+# -- reports --------------------------------------------------------------------------------------
+
+
+@pytest.fixture
+def tiny_run(tmp_path):
+    pytest.importorskip("matplotlib")
+    from bench.synthetic import write_synthetic_run
+
+    return write_synthetic_run(tmp_path / "run", tasks=("reach-v3",), methods={
+        "fixed-4": {"kind": "fixed", "n": 4},
+        "dvac-alpha2": {"kind": "dvac", "alpha": 2.0, "tau": None, "tail": 5, "window": 5, "n_min": 1, "n_max": None},
+    }, episodes_per_unit=2, chunk_size=8, max_steps=40, seed=3)
+
+
+@pytest.mark.parametrize("name", ["summary.json", "report.md", "report.html"])
+def test_a_full_disk_while_writing_the_report_names_the_file(tiny_run, monkeypatch, name):
+    import dvac.bench.report as report
+
+    monkeypatch.setattr(report, "write_figures", lambda *args: [])  # the figures' own test is below; they are slow
+    real_write_text = Path.write_text
+
+    def full_disk(self, data, *args, **kwargs):
+        if self.name.startswith(f".{name}."):  # atomic_write's temporary file for that name
+            real_write_text(self, data[:5], *args, **kwargs)
+            raise OSError(errno.ENOSPC, ENOSPC_TEXT)
+        return real_write_text(self, data, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    with pytest.raises(OSError) as caught:
+        report.build_report(tiny_run)
+    assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(tiny_run / name))
+    assert not [p for p in _listing(tiny_run) if ".tmp" in p]
+
+
+def test_a_full_disk_while_writing_a_figure_names_the_figures_directory(tiny_run, monkeypatch):
+    from matplotlib.figure import Figure
+
+    from dvac.bench.report import build_report
+
+    def full_disk(self, fname, *args, **kwargs):
+        Path(fname).write_bytes(b"\x89PNG")
+        raise OSError(errno.ENOSPC, ENOSPC_TEXT)
+
+    monkeypatch.setattr(Figure, "savefig", full_disk)
+    with pytest.raises(OSError) as caught:
+        build_report(tiny_run)
+    assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(tiny_run / "figures"))
+    assert not [p for p in _listing(tiny_run) if ".tmp" in p]
