@@ -9,6 +9,7 @@ fails with EFBIG.
 from __future__ import annotations
 
 import errno
+import json
 import os
 import subprocess
 import sys
@@ -112,3 +113,48 @@ def test_a_full_disk_while_reporting_names_the_file(tmp_path, monkeypatch, capsy
     assert main(["report", str(run_dir)]) == 1
     line = _one_line(capsys.readouterr().err)
     assert line == f"dvac report: error: cannot read or write {run_dir / 'summary.json'}: {ENOSPC_TEXT}"
+
+
+# -- malformed recorded episodes on resume ------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """A finished two-episode evaluation of a tiny policy: its checkpoint, run directory and episode file."""
+    pytest.importorskip("torch")
+    from bench.policies import TINY, make_checkpoint
+
+    root = tmp_path_factory.mktemp("eval")
+    checkpoint = make_checkpoint(root / "policy", tasks=["reach-v3"], **TINY)
+    run_dir = root / "run"
+    args = _eval_args(checkpoint, run_dir)
+    assert main(args) == 0
+    path = run_dir / "episodes" / "reach-v3__clean__fixed-2.jsonl"
+    return args, path, path.read_text()
+
+
+def _eval_args(checkpoint: Path, run_dir: Path) -> list[str]:
+    return ["eval", "--checkpoint", str(checkpoint), "--task", "reach", "--run-dir", str(run_dir), "--episodes", "2",
+            "--max-episode-steps", "10", "--num-envs", "2", "--workers", "1", "--num-steps", "4",
+            "--methods", "fixed-2", "--no-progress"]
+
+
+@pytest.mark.parametrize(
+    ("damage", "expected"),
+    [(lambda lines: [lines[0], json.dumps({k: v for k, v in json.loads(lines[1]).items() if k != "success"})],
+      ":2: episode record lacks field 'success'"),
+     (lambda lines: ["[1, 2]", lines[1]], ":1: an episode record must be a JSON object, got list [1,2]"),
+     (lambda lines: [lines[0], "3"], ":2: an episode record must be a JSON object, got int 3")],
+    ids=["missing-field", "a-list", "a-number"],
+)
+def test_a_malformed_recorded_episode_is_one_line_naming_file_line_and_field(recorded, capsys, damage, expected):
+    args, path, original = recorded
+    try:
+        path.write_text("".join(line + "\n" for line in damage(original.splitlines())))
+        capsys.readouterr()
+        assert main(args) == 2
+        line = _one_line(capsys.readouterr().err)
+        assert line.startswith(f"dvac eval: error: {path}{expected}"), line
+        assert "--redo" in line
+    finally:
+        path.write_text(original)

@@ -9,6 +9,7 @@ subprocess runs under a file-size limit (``RLIMIT_FSIZE``), where a real write f
 from __future__ import annotations
 
 import errno
+import json
 import os
 import subprocess
 import sys
@@ -18,6 +19,7 @@ from pathlib import Path
 import pytest
 
 from dvac._oserror import naming_the_file
+from dvac.records import EPISODE_FIELDS, read_jsonl
 
 ENOSPC_TEXT = os.strerror(errno.ENOSPC)  # "No space left on device"
 SRC = Path(__file__).resolve().parents[2] / "src"
@@ -261,3 +263,76 @@ def test_a_full_disk_while_writing_a_figure_names_the_figures_directory(tiny_run
         build_report(tiny_run)
     assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(tiny_run / "figures"))
     assert not [p for p in _listing(tiny_run) if ".tmp" in p]
+
+
+# -- recorded episodes ----------------------------------------------------------------------------
+
+FINGERPRINT = {"weights_sha256": "ab" * 32, "eval": {"num_steps": 10}}
+
+
+def _record(number: int, **changes) -> dict:
+    record = {**dict.fromkeys(EPISODE_FIELDS), "seed": number, "success": True, "policy_calls": 3,
+              "inference_time_s": 0.01, "fingerprint": FINGERPRINT}
+    record.update(changes)
+    return record
+
+
+def _check(path: Path, lines: list[str]) -> None:
+    from dvac.bench.rundir import check_recorded
+
+    path.write_text("".join(line + "\n" for line in lines))
+    check_recorded(path, read_jsonl(path), FINGERPRINT)
+
+
+def test_well_formed_records_pass(tmp_path):
+    _check(tmp_path / "e.jsonl", [json.dumps(_record(1)), json.dumps(_record(2, success=False))])
+
+
+@pytest.mark.parametrize("line", ["[1, 2]", "3", '"text"', "null"])
+def test_a_record_that_is_not_an_object_names_the_file_and_line(tmp_path, line):
+    path = tmp_path / "e.jsonl"
+    with pytest.raises(ValueError, match="must be a JSON object") as caught:
+        _check(path, [json.dumps(_record(1)), "", line])  # a blank line counts as a line, not as a record
+    message = str(caught.value)
+    assert message.startswith(f"{path}:3: ") and "\n" not in message and "--redo" in message
+
+
+MISSING = object()
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "expected"),
+    [("success", MISSING, "lacks field 'success'"),
+     ("seed", None, "field 'seed' must be an integer, got seed=null"),
+     ("seed", "7", 'field \'seed\' must be an integer, got seed="7"'),
+     ("success", "false", 'field \'success\' must be true or false, got success="false"'),
+     ("policy_calls", 2.5, "field 'policy_calls' must be an integer, got policy_calls=2.5"),
+     ("inference_time_s", None, "field 'inference_time_s' must be a number, got inference_time_s=null")],
+    ids=["missing", "null-seed", "string-seed", "string-success", "float-calls", "null-time"],
+)
+def test_a_record_a_resume_cannot_read_names_the_file_line_and_field(tmp_path, field, value, expected):
+    path = tmp_path / "e.jsonl"
+    bad = _record(2, **{field: value})
+    if value is MISSING:
+        del bad[field]
+    with pytest.raises(ValueError) as caught:
+        _check(path, [json.dumps(_record(1)), json.dumps(bad)])
+    message = str(caught.value)
+    assert message.startswith(f"{path}:2: ") and expected in message and "\n" not in message
+
+
+def test_a_record_without_a_fingerprint_is_still_refused_as_stale(tmp_path):
+    from dvac.bench.rundir import StaleEpisodesError
+
+    old = _record(1)
+    del old["fingerprint"]
+    with pytest.raises(StaleEpisodesError, match="without a fingerprint"):
+        _check(tmp_path / "e.jsonl", [json.dumps(old)])
+
+
+def test_records_not_read_from_the_file_are_counted(tmp_path):
+    from dvac.bench.rundir import check_recorded
+
+    path = tmp_path / "absent.jsonl"
+    with pytest.raises(ValueError, match=rf"^{path}: record 2: an episode record must be a JSON object, got list"):
+        check_recorded(path, [_record(1), [1, 2]], FINGERPRINT)

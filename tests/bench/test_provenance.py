@@ -119,13 +119,17 @@ def test_run_unit_refuses_stale_records_itself(tmp_path, checkpoints):
 
 def test_check_recorded_names_the_first_differing_field(tmp_path):
     from dvac.bench.rundir import StaleEpisodesError, check_recorded
+    from dvac.records import EPISODE_FIELDS
 
+    # check_recorded also refuses a record a resume cannot read: these carry every episode field.
+    episode = {**dict.fromkeys(EPISODE_FIELDS), "seed": 1_000_000, "success": True, "policy_calls": 1,
+               "inference_time_s": 0.01}
     fingerprint = {"weights_sha256": "ab" * 32, "eval": {"num_steps": 10, "tail": 5}}
-    check_recorded(tmp_path / "f.jsonl", [{"fingerprint": fingerprint}], fingerprint)  # equal: no error
+    check_recorded(tmp_path / "f.jsonl", [{**episode, "fingerprint": fingerprint}], fingerprint)  # equal: no error
     stale = {"weights_sha256": "ab" * 32, "eval": {"num_steps": 6, "tail": 5}}
     with pytest.raises(StaleEpisodesError, match=r"2 episode\(s\) recorded with a different eval\.num_steps "
                                                  r"\(recorded 6, now 10\)"):
-        check_recorded(tmp_path / "f.jsonl", [{"fingerprint": stale}] * 2, fingerprint)
+        check_recorded(tmp_path / "f.jsonl", [{**episode, "fingerprint": stale}] * 2, fingerprint)
 
 
 def test_fewer_episodes_than_recorded_reports_exactly_the_planned_seeds(tmp_path, checkpoints, capsys):

@@ -25,7 +25,14 @@ from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from dvac.records import canonical_json, file_sha256, first_difference, package_versions
+from dvac._validate import is_int, is_real
+from dvac.records import (
+    EPISODE_FIELDS,
+    canonical_json,
+    file_sha256,
+    first_difference,
+    package_versions,
+)
 
 __all__ = [
     "LOCK_FILE",
@@ -163,8 +170,59 @@ def _show(value: Any) -> str:
     return text if len(text) <= 40 else text[:37] + "..."
 
 
+_RESUME_FIELDS = {
+    "seed": (is_int, "an integer"),
+    "success": (lambda value: isinstance(value, bool), "true or false"),
+    "policy_calls": (is_int, "an integer"),
+    "inference_time_s": (is_real, "a number"),
+}
+"""What a resume reads from a recorded episode (its seed and outcome, the run manifest's latency): the check
+of each field's type and its wording."""
+
+
+def _record_lines(path: str | os.PathLike, count: int) -> list[int] | None:
+    """The line number of each of the ``count`` records ``read_jsonl(path)`` returned (it skips blank lines).
+
+    None when the file no longer holds that many records (then records are counted instead).
+    """
+    try:
+        lines = Path(path).read_text(encoding="utf-8").split("\n")
+    except (OSError, UnicodeDecodeError):
+        return None
+    numbers = [number for number, line in enumerate(lines[:-1], start=1) if line.strip()]
+    return numbers if len(numbers) == count else None
+
+
+def _check_shape(path: str | os.PathLike, records: Sequence[Any]) -> None:
+    """ValueError naming the file, the line and the field of the first record a resume could not read."""
+    for index, record in enumerate(records):
+        if not isinstance(record, Mapping):
+            problem = f"an episode record must be a JSON object, got {type(record).__name__} {_show(record)}"
+        else:
+            absent = [name for name in EPISODE_FIELDS if name not in record]
+            wrong = [name for name, (ok, _) in _RESUME_FIELDS.items() if name in record and not ok(record[name])]
+            if absent:
+                problem = f"episode record lacks field {absent[0]!r}" + (
+                    f" (and {len(absent) - 1} more: {absent[1:]})" if len(absent) > 1 else "")
+            elif wrong:
+                name = wrong[0]
+                problem = f"field {name!r} must be {_RESUME_FIELDS[name][1]}, got {name}={_show(record[name])}"
+            else:
+                continue
+        lines = _record_lines(path, len(records))
+        where = f"{path}:{lines[index]}" if lines is not None else f"{path}: record {index + 1}"
+        raise ValueError(f"{where}: {problem}; the file is corrupt: fix or delete that line, or pass --redo to "
+                         "discard the recorded episodes and run them again")
+
+
 def check_recorded(path: str | os.PathLike, records: Sequence[Mapping[str, Any]], fingerprint: Mapping[str, Any]) -> None:
-    """Refuse (:class:`StaleEpisodesError`, one line) when any record's fingerprint differs from ``fingerprint``."""
+    """Refuse (one line) recorded episodes a resume must not reuse.
+
+    ValueError naming the file, the line and the field when a record is not a JSON object, lacks an
+    episode field or holds a seed, outcome or cost of the wrong type (the resume reads them);
+    :class:`StaleEpisodesError` when any record's fingerprint differs from ``fingerprint``.
+    """
+    _check_shape(path, records)
     stale = [r for r in records if first_difference(r.get("fingerprint"), fingerprint) is not None]
     if not stale:
         return
