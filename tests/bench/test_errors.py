@@ -336,3 +336,25 @@ def test_records_not_read_from_the_file_are_counted(tmp_path):
     path = tmp_path / "absent.jsonl"
     with pytest.raises(ValueError, match=rf"^{path}: record 2: an episode record must be a JSON object, got list"):
         check_recorded(path, [_record(1), [1, 2]], FINGERPRINT)
+
+
+# -- the write probe ------------------------------------------------------------------------------
+
+
+@pytest.mark.xfail(strict=True, reason="pipeline.check_writable must remove its probe when writing it fails "
+                                       "(the lead's file: unlink in a finally)")
+def test_a_failed_write_probe_leaves_no_file(tmp_path, monkeypatch):
+    from dvac.bench.pipeline import check_writable
+
+    real_write_text = Path.write_text
+
+    def full_disk(self, data, *args, **kwargs):
+        if self.name.startswith(".write-probe-"):
+            real_write_text(self, "", *args, **kwargs)  # open() created it; the write itself fails
+            raise OSError(errno.ENOSPC, ENOSPC_TEXT)
+        return real_write_text(self, data, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "write_text", full_disk)
+    with pytest.raises(ValueError, match=f"is not writable: {ENOSPC_TEXT}"):
+        check_writable(tmp_path / "run")
+    assert _listing(tmp_path / "run") == []
