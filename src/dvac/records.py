@@ -57,17 +57,21 @@ def atomic_write(path: str | os.PathLike, write: Callable[[Path], None]) -> Path
     """Call ``write(temp_path)`` on a temporary file beside ``path``, then rename it onto ``path``.
 
     Readers see the old file or the complete new one, never a partial write. The result gets ordinary
-    (umask) permissions: ``mkstemp`` creates owner-only files, and results are meant to be shared.
+    (umask) permissions: ``mkstemp`` creates owner-only files, and results are meant to be shared. A failed
+    write that does not say which file (a full disk) is re-raised naming ``path``.
     """
+    from ._oserror import naming_the_file
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     tmp = Path(tmp_name)
     try:
-        write(tmp)
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
+        with naming_the_file(path):
+            write(tmp)
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     finally:

@@ -84,6 +84,7 @@ def build_report(run_dir: str | os.PathLike[str] | Run, *, latency_s: float = DE
     Raises:
         FileNotFoundError: no such run directory (or no ``run.json``).
         ValueError: the run has no finished episode (nothing to report), or is malformed.
+        OSError: a file could not be written (a full disk); it names the file.
     """
     run = run_dir if isinstance(run_dir, Run) else load_run(run_dir)
     if not run.all_episodes:
@@ -91,6 +92,7 @@ def build_report(run_dir: str | os.PathLike[str] | Run, *, latency_s: float = DE
         raise ValueError(f"nothing to report: the run at {str(run.run_dir)!r} has no finished episodes "
                          f"({planned} planned); run the evaluation first")
     summary = summarize(run)
+    # Every file below is written atomically; a failed write (a full disk) names its file.
     summary_path = write_summary(run.run_dir, summary)
     analysis = analyze(run, latency_s=latency_s)
     analysis_path = run.run_dir / ANALYSIS_FILE
