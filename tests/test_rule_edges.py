@@ -27,7 +27,7 @@ def test_reset_drops_the_window_so_a_new_chunk_size_works():
 
 def test_adaptive_threshold_refuses_empty_windows():
     window = np.ones((2, 3, 4))
-    with pytest.raises(ValueError, match=r"counts must have shape \(2,\) with every entry >= 1, got counts=\[1, 0\]"):
+    with pytest.raises(ValueError, match=r"counts must have shape \(2,\) with integer entries in \[1, m=3\], got counts=\[1, 0\]"):
         dvac.adaptive_threshold(window, np.array([1, 0]), 2.0)
     tau = dvac.adaptive_threshold(window, np.array([1, 3]), 2.0)
     np.testing.assert_allclose(tau, [1.0, 1.0])

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from ._array import array_namespace, at_least_float32, device, to_numpy
-from ._validate import is_int, require_int, require_tail
+from ._validate import is_int, is_real, require_float, require_int, require_tail
 
 CONVENTIONS = ("noise_at_1", "noise_at_0")
 
@@ -32,6 +32,7 @@ __all__ = [
     "execution_length",
     "adaptive_threshold",
     "check_finite",
+    "check_real",
 ]
 
 
@@ -101,6 +102,7 @@ def tail_variance(estimates: Any, tail: int, *, weights: Any = None) -> Any:
         for 16-bit estimates (their squared deviations underflow in half precision).
     """
     xp = array_namespace(estimates)
+    check_real(estimates, "estimates")
     estimates = at_least_float32(estimates)
     if estimates.ndim < 3:
         raise ValueError(f"estimates must have shape (..., K, H, D), got estimates.shape={tuple(estimates.shape)}")
@@ -110,6 +112,8 @@ def tail_variance(estimates: Any, tail: int, *, weights: Any = None) -> Any:
     mean = xp.mean(z, axis=-3, keepdims=True)
     per_dim = xp.mean((z - mean) ** 2, axis=-3)  # (..., H, D)
     if weights is not None:
+        if hasattr(weights, "dtype") and complex_dtype(weights.dtype):  # a bool mask is fine: 0/1 weights
+            raise ValueError(f"weights must be real, got weights.dtype={weights.dtype}")
         w = xp.asarray(weights, dtype=estimates.dtype, device=device(estimates))
         if w.ndim != 1 or w.shape[0] != estimates.shape[-1]:
             raise ValueError(
@@ -142,6 +146,30 @@ def check_finite(variance: Any, name: str = "variance", *, non_negative: bool = 
         )
 
 
+def check_real(x: Any, name: str) -> None:
+    """Raise unless ``x`` has a real (integer or floating) dtype: a bool array would be read as variances of
+    0 and 1, and a complex one compares by its real part alone (or not at all)."""
+    if not real_dtype(x.dtype):
+        raise ValueError(f"{name} must have a real (floating or integer) dtype, got {name}.dtype={x.dtype}")
+
+
+def _check_tau(tau: Any, variance: Any, xp: Any) -> Any:
+    """``tau`` validated and shaped to compare with ``variance`` (..., H): a finite real scalar, or a finite
+    real array broadcastable to ``variance.shape[:-1]``. NaN > V is False everywhere, so a NaN tau would
+    silently run n_max actions; an infinite one is an overflow upstream."""
+    if isinstance(tau, int | float | np.integer | np.floating | bool | np.bool_):
+        if not is_real(tau) or not np.isfinite(tau):
+            raise ValueError(f"tau must be finite: a real number or a real array, got tau={tau!r}")
+        return float(tau)
+    if not hasattr(tau, "dtype"):
+        tau = np.asarray(tau)
+    check_real(tau, "tau")
+    tau_b = xp.asarray(tau, dtype=variance.dtype, device=device(variance))
+    if not bool(xp.all(xp.isfinite(tau_b))):
+        raise ValueError(f"tau must be finite, got tau={to_numpy(tau_b).tolist()}")
+    return xp.broadcast_to(tau_b, tuple(variance.shape[:-1]))[..., None]
+
+
 def execution_length(variance: Any, tau: Any, *, n_min: int, n_max: int) -> Any:
     """Executed prefix length N_exec from a variance sequence and a threshold (paper Eqs. Kh, Nexec).
 
@@ -151,7 +179,7 @@ def execution_length(variance: Any, tau: Any, *, n_min: int, n_max: int) -> Any:
 
     Args:
         variance: V, shape (..., H).
-        tau: threshold, a scalar or an array broadcastable to ``variance.shape[:-1]``.
+        tau: threshold, a finite scalar or a finite array broadcastable to ``variance.shape[:-1]``.
         n_min: minimum executed actions, 1 <= n_min <= n_max.
         n_max: maximum executed actions, n_max <= H.
 
@@ -160,15 +188,12 @@ def execution_length(variance: Any, tau: Any, *, n_min: int, n_max: int) -> Any:
             shape ``variance.shape[:-1]``, same array kind and device as ``variance``.
     """
     xp = array_namespace(variance)
+    check_real(variance, "variance")
     variance = at_least_float32(variance)
     horizon = variance.shape[-1]
     _check_lengths(n_min, n_max, horizon)
     check_finite(variance)
-    if isinstance(tau, int | float):
-        tau_b = tau
-    else:
-        tau_b = xp.asarray(tau, dtype=variance.dtype, device=device(variance))
-        tau_b = xp.broadcast_to(tau_b, tuple(variance.shape[:-1]))[..., None]
+    tau_b = _check_tau(tau, variance, xp)
     high = variance > tau_b  # (..., H) bool
     high_int = xp.astype(high, xp.int32)
     first = xp.argmax(high_int, axis=-1)  # index of the first True (0 when none)
@@ -183,6 +208,8 @@ def execution_length(variance: Any, tau: Any, *, n_min: int, n_max: int) -> Any:
 
 _NAMESPACES: dict[type, Any] = {}
 _HALF: dict[Any, bool] = {}
+_COMPLEX: dict[Any, bool] = {}
+_REAL: dict[Any, bool] = {}
 
 
 def namespace_of(x: Any) -> Any:
@@ -199,6 +226,23 @@ def half_dtype(dtype: Any) -> bool:
     if half is None:
         half = _HALF[dtype] = str(dtype).split(".")[-1] in ("float16", "bfloat16")
     return half
+
+
+def complex_dtype(dtype: Any) -> bool:
+    """Whether arrays of this dtype (NumPy, torch or JAX) are complex, cached by dtype."""
+    cplx = _COMPLEX.get(dtype)
+    if cplx is None:
+        cplx = _COMPLEX[dtype] = str(dtype).split(".")[-1].startswith("complex")
+    return cplx
+
+
+def real_dtype(dtype: Any) -> bool:
+    """Whether arrays of this dtype (NumPy, torch or JAX) hold real numbers (neither bool nor complex),
+    cached by dtype: the per-call check is a dict lookup."""
+    real = _REAL.get(dtype)
+    if real is None:
+        real = _REAL[dtype] = str(dtype).split(".")[-1] not in ("bool", "bool_") and not complex_dtype(dtype)
+    return real
 
 
 def lengths_host(variance: np.ndarray, tau: np.ndarray | float, n_min: int, n_max: int) -> np.ndarray:
@@ -234,6 +278,8 @@ def _check_lengths(n_min: int, n_max: int, horizon: int) -> None:
     if horizon < 1:
         raise ValueError(f"the chunk size H must be >= 1, got a variance with H={horizon}")
     require_int("n_min", n_min, low=1)
+    if n_min > horizon:
+        raise ValueError(f"n_min must be <= the chunk size H={horizon}, got n_min={n_min}")
     if not is_int(n_max) or n_max < n_min:
         raise ValueError(f"n_max must be an integer >= n_min={n_min}, got n_max={n_max!r}")
     if n_max > horizon:
@@ -246,19 +292,26 @@ def adaptive_threshold(window_values: Any, counts: Any, alpha: float) -> Any:
     Args:
         window_values: shape (B, m, H): up to m previous variance sequences per row; slot j of row b is
             valid when j < counts[b] (slots beyond are ignored, whatever they hold).
-        counts: shape (B,), the number of valid sequences per row, each >= 1 (0 is refused: an empty
-            window has no mean, and a NaN tau would silently mean "run N_max").
-        alpha: tolerance in units of the window's population standard deviation, >= 0.
+        counts: shape (B,), integers, the number of valid sequences per row, 1 <= counts[b] <= m (0 is
+            refused: an empty window has no mean, and a NaN tau would silently mean "run N_max"; more than m
+            or a fraction would weigh slots that do not exist).
+        alpha: tolerance in units of the window's population standard deviation, finite and >= 0.
 
     Returns:
         tau: shape (B,), same array kind and device as ``window_values``.
     """
     xp = array_namespace(window_values)
+    check_real(window_values, "window_values")
     window_values = at_least_float32(window_values)
+    if window_values.ndim != 3:
+        raise ValueError(f"window_values must have shape (B, m, H), got window_values.shape={tuple(window_values.shape)}")
     b, m, h = window_values.shape
+    require_float("alpha", alpha, low=0.0)  # validated, not converted: its type keeps NumPy's promotion
     counts_host = np.asarray(counts if isinstance(counts, list | tuple | np.ndarray) else to_numpy(counts))
-    if counts_host.shape != (b,) or (counts_host < 1).any():
-        raise ValueError(f"counts must have shape ({b},) with every entry >= 1, got counts={counts_host.tolist()}")
+    if (counts_host.shape != (b,) or (counts_host.size and counts_host.dtype.kind not in "iu")
+            or (counts_host < 1).any() or (counts_host > m).any()):
+        raise ValueError(f"counts must have shape ({b},) with integer entries in [1, m={m}], "
+                         f"got counts={counts_host.tolist()}")
     counts = xp.asarray(counts, device=device(window_values))
     slots = xp.arange(m, device=device(window_values))
     valid = xp.astype(slots[None, :] < counts[:, None], window_values.dtype)[:, :, None]  # (B, m, 1)
@@ -267,4 +320,9 @@ def adaptive_threshold(window_values: Any, counts: Any, alpha: float) -> Any:
     mu = xp.sum(values, axis=(1, 2)) / n_values
     dev = (values - mu[:, None, None]) * valid
     sigma = xp.sqrt(xp.sum(dev**2, axis=(1, 2)) / n_values)
-    return mu + alpha * sigma
+    tau = mu + alpha * sigma
+    if not bool(xp.all(xp.isfinite(tau))):  # a NaN tau would silently mean "run N_max"
+        rows = np.flatnonzero(~np.isfinite(to_numpy(tau))).tolist()
+        raise ValueError(f"window_values must be finite in their valid slots (tau = mu + alpha * sigma came out "
+                         f"non-finite), got a non-finite tau in rows {rows}")
+    return tau

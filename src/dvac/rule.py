@@ -23,7 +23,7 @@ import numpy as np
 
 from ._array import array_namespace, device, host_view, to_numpy
 from ._validate import check_env_ids, is_int, is_real
-from .maths import check_finite, half_dtype, lengths_host, namespace_of, threshold_host
+from .maths import check_finite, check_real, half_dtype, lengths_host, namespace_of, threshold_host
 
 __all__ = ["DVACConfig", "DVAC", "Decision"]
 
@@ -91,6 +91,11 @@ class Decision:
     """Threshold used per row (float64)."""
     v_total: np.ndarray
     """V_total = sum_k V(k) per row (float64), the paper's scalar diagnostic."""
+
+
+def _empty_decision() -> Decision:
+    """The decision of an empty batch (variance of shape (0, H)): int64 and float64 arrays of shape (0,)."""
+    return Decision(n_exec=np.zeros(0, dtype=np.int64), tau=np.zeros(0), v_total=np.zeros(0))
 
 
 class DVAC:
@@ -254,14 +259,9 @@ class DVAC:
         b, horizon = host.shape
         if self._host is not None and self._host.dtype == np.float64 and host.dtype != np.float64:
             host = host.astype(np.float64)  # decide in the window's (wider) precision
-        if self.num_envs is None:
-            if env_ids is not None:
-                raise ValueError("env_ids needs num_envs: pass DVAC(..., num_envs=B) or decide on the full batch first")
-            self.num_envs = b
-            self._counts = np.zeros(b, dtype=np.int64)
-            self._next = np.zeros(b, dtype=np.int64)
-        rows = self._rows(env_ids, b)
         n_max = horizon if self.n_max is None else self.n_max
+        if self.n_min > horizon:  # refused like n_max > H rather than clamped to H in silence
+            raise ValueError(f"n_min must be <= the chunk size H={horizon}, got n_min={self.n_min}")
         if n_max > horizon:
             raise ValueError(f"n_max must be <= the chunk size H={horizon}, got n_max={n_max}")
         if self._host is not None and self._host.shape[2] != horizon:
@@ -269,6 +269,19 @@ class DVAC:
                 f"variance has H={horizon} but earlier chunks had H={self._host.shape[2]}; "
                 "reset() the rule (all environments) first"
             )
+        if self.num_envs is None:
+            if env_ids is not None:
+                raise ValueError("env_ids needs num_envs: pass DVAC(..., num_envs=B) or decide on the full batch first")
+            if b == 0:  # decides nothing, and a batch of no rows fixes no number of environments
+                return _empty_decision()
+            self.num_envs = b
+            self._counts = np.zeros(b, dtype=np.int64)
+            self._next = np.zeros(b, dtype=np.int64)
+        if b == 0:  # no row decides: the windows stay as they are (env_ids, if given, must name no row)
+            if env_ids is not None:
+                self._rows(env_ids, 0)
+            return _empty_decision()
+        rows = self._rows(env_ids, b)
 
         if self.config.adaptive:
             tau = self._adaptive_tau(host, rows)
@@ -302,8 +315,10 @@ class DVAC:
             host = to_numpy(variance)
         if half_dtype(host.dtype):
             host = host.astype(np.float32)  # exact: every 16-bit float is a float32
+        check_real(host, "variance")  # a bool array would pass as variances of 0 and 1
         # min >= 0 rules out NaN (which compares False) and negatives; max < inf then rules out +inf.
-        if not (host.min() >= 0 and host.max() < np.inf):
+        # An empty batch has no value to check (and min() of no values raises).
+        if host.shape[0] and not (host.min() >= 0 and host.max() < np.inf):
             check_finite(host, non_negative=True)  # raises, naming the first bad entry
         if self._kind is not None and not _same_framework(self._kind, type(variance)):
             raise ValueError(

@@ -24,7 +24,7 @@ import numpy as np
 
 from ._array import at_least_float32, device, host_view, is_array, same_framework
 from ._validate import require_int, require_tail
-from .maths import check_convention, half_dtype, namespace_of, tail_variance
+from .maths import check_convention, half_dtype, namespace_of, real_dtype, tail_variance
 
 __all__ = ["SampleResult", "StepInfo", "sample", "euler_times"]
 
@@ -106,6 +106,8 @@ def sample(
         ) from None
     if noise.ndim != 3:
         raise ValueError(f"noise must have shape (B, H, D), got noise.shape={tuple(noise.shape)}")
+    if not real_dtype(noise.dtype):  # bool noise would integrate from 0/1 corners, complex from a plane
+        raise ValueError(f"noise must have a real (floating) dtype, not bool or complex, got noise.dtype={noise.dtype}")
     batch = noise.shape[0]
     dt = plan.dt
     kept: list[Any] = []  # with on_step: the clean estimates of the tail steps only
