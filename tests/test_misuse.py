@@ -3,6 +3,9 @@ value, or (an empty batch) handled as NumPy users expect."""
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import numpy as np
 import pytest
 
@@ -32,6 +35,41 @@ def full_rule(num_envs=3, horizon=4, window=2, seed=0):
         rule.decide(v)
     assert rule._full
     return rule, history
+
+
+# -- one rule, one executor ------------------------------------------------------------------------------
+
+
+def test_a_rule_bound_by_an_executor_is_refused_by_a_second():
+    rule = dvac.DVAC(alpha=2.0)
+    first = dvac.DVACExecutor(Policy(), rule, num_envs=2)
+    with pytest.raises(ValueError, match=r"rule=DVAC\(alpha=2\.0.*give each executor its own rule"):
+        dvac.DVACExecutor(Policy(), rule, num_envs=2)
+    first.act(np.zeros((2, 1)))  # the first executor keeps its rule and its windows
+    assert first.rule is rule and rule._counts.tolist() == [1, 1]
+    # Rebinding by the owner itself is no second binding.
+    assert rule.bind(2, owner=first) is rule
+
+
+def test_one_config_gives_each_executor_its_own_rule():
+    config = dvac.DVACConfig(alpha=1.0)
+    a, b = (dvac.DVACExecutor(Policy(), config, num_envs=2) for _ in range(2))
+    assert a.rule is not b.rule
+    a.act(np.zeros((2, 1)))
+    assert a.rule._counts.tolist() == [1, 1] and b.rule._counts.tolist() == [0, 0]
+
+
+def test_a_bound_rule_still_pickles_and_copies():
+    rule = dvac.DVAC(alpha=2.0)
+    executor = dvac.DVACExecutor(Policy(), rule, num_envs=2)
+    executor.act(np.zeros((2, 1)))
+    restored = pickle.loads(pickle.dumps(rule))
+    assert restored._counts.tolist() == [1, 1]
+    twin = copy.deepcopy(executor)  # the copy's rule is its own, not the original's
+    assert twin.rule is not rule
+    for _ in range(4):  # the first chunk runs all H = 4 actions; the 4th act queries again
+        twin.act(np.zeros((2, 1)))
+    assert twin.rule._counts.tolist() == [2, 2] and rule._counts.tolist() == [1, 1]
 
 
 # -- counts, alpha and tau -------------------------------------------------------------------------------

@@ -16,6 +16,7 @@ values decide alike; float64 chunks widen the window (never narrowed).
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar
 
@@ -137,6 +138,7 @@ class DVAC:
         self._steady_slot: int | None = None
         self._scratch: np.ndarray | None = None  # (B, m, H) deviations of the window (never handed out)
         self._high: np.ndarray | None = None  # (B, H + 1) bool, V > tau with a sentinel column
+        self._owner: weakref.ref | None = None  # the executor that bound the rule (see bind)
 
     @classmethod
     def from_config(cls, config: DVACConfig, *, num_envs: int | None = None) -> DVAC:
@@ -176,11 +178,21 @@ class DVAC:
             return self._host.copy()
         return self._xp.asarray(self._host.copy(), device=self._device)
 
-    def bind(self, num_envs: int) -> DVAC:
+    def bind(self, num_envs: int, *, owner: Any = None) -> DVAC:
         """Fix the number of environments of a rule created without one (``DVAC(num_envs=None)``); returns self.
 
-        Executors bind the user's own rule rather than a copy, so ``rule.reset()`` on it keeps working.
+        Executors bind the user's own rule rather than a copy, so ``rule.reset()`` on it keeps working, and
+        pass themselves as ``owner``: a rule holds one rolling window per environment id, so a second
+        executor feeding the same rule would mix its chunks into the first one's windows. Binding to another
+        owner while the first is alive is refused (held weakly: a discarded executor frees its rule).
         """
+        current = None if self._owner is None else self._owner()
+        if owner is not None and current is not None and current is not owner:
+            raise ValueError(
+                f"rule={self!r} is already bound to another {type(current).__name__}: both would feed one "
+                "rolling window per environment; give each executor its own rule (a new dvac.DVAC(...), or "
+                "pass a dvac.DVACConfig and each executor builds its own)"
+            )
         if self.num_envs is None:
             if not is_int(num_envs) or num_envs < 1:
                 raise ValueError(f"num_envs must be an integer >= 1, got num_envs={num_envs!r}")
@@ -190,7 +202,15 @@ class DVAC:
             self._next = np.zeros(self.num_envs, dtype=np.int64)
         elif self.num_envs != num_envs:
             raise ValueError(f"rule was built for num_envs={self.num_envs}, got num_envs={num_envs}")
+        if owner is not None:
+            self._owner = weakref.ref(owner)
         return self
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A weak reference cannot be pickled: a copied or unpickled rule is owned by no executor until bound.
+        state = self.__dict__.copy()
+        state["_owner"] = None
+        return state
 
     def decide(self, variance: Any, env_ids: Any = None) -> np.ndarray:
         """N_exec per row. ``variance``: (b, H), rows of ``env_ids`` (default: all B). Returns int64 (b,)."""

@@ -27,7 +27,9 @@ class DVACExecutor(ChunkExecutor):
             raise ValueError(f"rule must be a dvac.DVAC, a dvac.DVACConfig or None, got {type(rule).__name__}")
         elif rule.num_envs is not None and rule.num_envs != num_envs:
             raise ValueError(f"rule was built for num_envs={rule.num_envs} but the executor runs num_envs={num_envs}")
-        self.rule = rule.bind(num_envs)  # the caller's own object: rule.reset() on it acts on this executor
+        # the caller's own object, so rule.reset() on it acts on this executor; claimed, so that no second
+        # executor feeds the same windows
+        self.rule = rule.bind(num_envs, owner=self)
 
     def _execution_lengths(self, output: ChunkOutput, variance: Any, env_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         if variance is None:
