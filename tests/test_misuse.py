@@ -125,6 +125,28 @@ def test_n_min_beyond_the_chunk_is_refused_like_n_max():
     assert dvac.DVAC(n_min=4).decide(np.tile(np.arange(4.0), (2, 1))).tolist() == [4, 4]  # n_min = H is fine
 
 
+# -- NFE ----------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("nfe", [-1, 2.5, True, None])
+def test_executors_refuse_an_nfe_that_is_not_a_count(nfe):
+    for executor in (dvac.DVACExecutor(Policy(nfe), num_envs=2), dvac.FixedHorizon(Policy(nfe), 2, num_envs=2)):
+        with pytest.raises(ValueError, match=f"nfe as an integer >= 0.*got nfe={nfe!r}"):
+            executor.act(np.zeros((2, 1)))
+        # refused before anything was counted or queued
+        assert executor.nfe.tolist() == [0, 0] and executor.queries.tolist() == [0, 0]
+        assert executor.calls_policy.all()
+
+
+def test_executors_count_an_nfe_of_zero_and_numpy_integers():
+    executor = dvac.FixedHorizon(Policy(np.int64(3)), 2, num_envs=2)
+    executor.act(np.zeros((2, 1)))
+    assert executor.nfe.tolist() == [3, 3]
+    executor = dvac.FixedHorizon(Policy(0), 2, num_envs=1)
+    executor.act(np.zeros((1, 1)))
+    assert executor.nfe.tolist() == [0]
+
+
 # -- bool and complex arrays -----------------------------------------------------------------------------
 
 

@@ -37,7 +37,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from .._array import is_array, to_numpy
-from .._validate import check_env_ids, require_int
+from .._validate import check_env_ids, is_int, require_int
 from ..maths import tail_variance
 from .protocol import ChunkOutput, ChunkPolicy, DecisionRecord, Plan, batch_size, take_rows
 
@@ -288,6 +288,9 @@ class ChunkExecutor:
         if actions.ndim != 3 or actions.shape[0] != b:
             raise ValueError(f"policy.predict_chunk must return actions of shape ({b}, H, A), got {actions.shape}")
         _check_finite_actions(actions, env_ids, "action")
+        if not is_int(output.nfe) or output.nfe < 0:  # checked before any counter or queue changes
+            raise ValueError(f"policy.predict_chunk must return ChunkOutput.nfe as an integer >= 0 (network "
+                             f"evaluations per environment), got nfe={output.nfe!r}")
         if self.num_samples > 1:
             expected = (b, self.num_samples, *actions.shape[1:])
             if output.samples is None or tuple(output.samples.shape) != expected:
