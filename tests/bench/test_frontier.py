@@ -330,3 +330,76 @@ def test_old_run_without_random_or_fixed(tmp_path: Path) -> None:
         "dvac-alpha2": DEFAULT_SYNTHETIC_METHODS["dvac-alpha2"]}, episodes_per_unit=2, chunk_size=8, max_steps=40)
     (row,) = A.summarize(A.load_run(only_dvac), resamples=50)["rows"]
     assert row["frontier_gap"] is None and row["frontier_gap_ci95"] is None and row["null_gap"] is None
+
+
+# --------------------------------------------------------------------------------------------------
+# Episodes without NFE, episodes without policy calls
+# --------------------------------------------------------------------------------------------------
+
+
+def _without_nfe(episodes: list[SimpleNamespace]) -> list[SimpleNamespace]:
+    """The same episodes from a policy that leaves ``ChunkOutput.nfe`` at its default 0."""
+    return [SimpleNamespace(**{**vars(ep), "nfe": 0}) for ep in episodes]
+
+
+DVAC_A = _episodes("dvac", [1, 1, 1, 0], [10, 10, 20, 20])
+
+
+def test_no_reported_nfe_leaves_the_nfe_axis_out_and_keeps_the_others() -> None:
+    with_nfe = case_frontier(_case(**{"dvac-a": DVAC_A}), resamples=300, seed=3)
+    data = case_data("task", "clean", {k: _without_nfe(v) for k, v in {**FIXED, "dvac-a": DVAC_A}.items()})
+    case = case_frontier(data, resamples=300, seed=3)
+    assert "no episode reports its NFE" in case["curves"]["nfe"]["omitted"]
+    assert case["curves"]["nfe"]["fixed_points"] == [] and case["curves"]["nfe"]["envelope"] == []
+    for name, m in case["methods"].items():
+        assert m["frontier"]["nfe"] is None
+        # the other axes are those of the same episodes with their NFE reported
+        for axis in ("calls", "calls_per_100_steps"):
+            assert m["frontier"][axis] == with_nfe["methods"][name]["frontier"][axis]
+    assert case["curves"]["calls"] == with_nfe["curves"]["calls"]
+    (pooled,) = [p for p in pool_cases([case]) if p["method"] == "dvac-a"]
+    assert pooled["frontier"]["nfe"] is None and pooled["frontier"]["calls"] is not None
+
+
+def test_nfe_reported_by_only_some_methods_leaves_the_nfe_axis_out() -> None:
+    # dvac-a's NFE 0 would otherwise sit "below" every fixed horizon on the NFE axis: a gap that means nothing.
+    case = case_frontier(_case(**{"dvac-a": _without_nfe(DVAC_A)}), resamples=100)
+    assert case["curves"]["nfe"]["omitted"] == ("episodes of ['dvac-a'] call the policy but report NFE 0: "
+                                               "the NFE axis is left out")
+    assert all(m["frontier"]["nfe"] is None for m in case["methods"].values())
+    assert case["methods"]["dvac-a"]["frontier"]["calls"]["gap"] == pytest.approx(
+        0.75 - (0.5 + 0.5 * math.log(1.5) / math.log(2)))
+
+
+def test_a_run_without_nfe_is_summarized_and_reported_on_policy_calls(tmp_path: Path) -> None:
+    from dvac.bench import report as R
+
+    run_dir = write_synthetic_run(tmp_path / "run", tasks=("t",), methods={
+        k: DEFAULT_SYNTHETIC_METHODS[k] for k in ("fixed-4", "fixed-8", "dvac-alpha2")},
+        episodes_per_unit=3, chunk_size=8, max_steps=40, num_steps=0)  # num_steps=0: every episode has nfe 0
+    summary = A.summarize(A.load_run(run_dir), resamples=50)
+    rows = {r["method"]: r for r in summary["rows"]}
+    assert rows["dvac-alpha2"]["frontier_gap"] is not None and rows["dvac-alpha2"]["frontier_gap_nfe"] is None
+    (case,) = summary["frontier"]["cases"]
+    assert "omitted" in case["curves"]["nfe"]
+    paths = R.build_report(run_dir, latency_s=0.2)
+    assert paths.markdown.is_file()
+
+
+def test_a_fixed_horizon_episode_without_policy_calls_is_refused() -> None:
+    # A resample drawing only such a seed would put the horizon at cost 0: off the log-cost axis.
+    empty = [SimpleNamespace(**{**vars(ep), "policy_calls": 0, "nfe": 0, "steps": 0, "exec_lengths": []})
+             if ep.seed == 3 else ep for ep in FIXED["fixed-8"]]
+    with pytest.raises(ValueError, match=r"task / clean: fixed method 'fixed-8' has an episode with "
+                                         r"policy_calls=0 \(seed 3, steps=0\)"):
+        case_frontier(case_data("task", "clean", {**FIXED, "fixed-8": empty}), resamples=10)
+
+
+def test_a_method_without_policy_calls_sits_below_the_cheapest_horizon() -> None:
+    idle = [SimpleNamespace(**{**vars(ep), "policy_calls": 0, "nfe": 0, "steps": 0, "exec_lengths": []})
+            for ep in _episodes("te", [0, 0, 0, 0], [1] * 4)]
+    case = case_frontier(_case(idle=idle), resamples=100)
+    entry = case["methods"]["idle"]["frontier"]
+    for axis in ("calls", "nfe"):  # no call, so its NFE 0 is no missing report: the NFE axis stays
+        assert entry[axis]["position"] == "below" and entry[axis]["gap"] == pytest.approx(0.0 - 0.25)
+    assert "omitted" not in case["curves"]["nfe"]

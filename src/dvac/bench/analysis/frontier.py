@@ -36,7 +36,7 @@ from dvac._validate import require_int
 __all__ = [
     "AXES", "AXIS_LABELS", "HEADLINE_AXIS", "DEFAULT_RESAMPLES", "DEFAULT_BOOTSTRAP_SEED", "DEFAULT_BASELINE",
     "BELOW", "WITHIN", "ABOVE", "POSITION_NAMES", "envelope_indices", "frontier_at", "null_curve_at",
-    "CaseData", "case_data", "bootstrap_stream", "resample_weights", "case_means", "case_frontier", "pool_cases", "is_oracle",
+    "CaseData", "case_data", "omitted_axes", "bootstrap_stream", "resample_weights", "case_means", "case_frontier", "pool_cases", "is_oracle",
 ]
 
 AXES = ("calls", "nfe", "calls_per_100_steps")
@@ -266,6 +266,35 @@ def case_means(data: CaseData, weights: np.ndarray) -> dict[str, np.ndarray]:
         }
 
 
+def _check_fixed_calls(data: CaseData, fixed: np.ndarray) -> None:
+    """Raise if a fixed method has an episode without policy calls: a resample drawing only such seeds would
+    put the horizon at cost 0, off the log-cost axis (other methods at cost 0 sit below every horizon)."""
+    for i in fixed:
+        zero = np.flatnonzero(data.mask[i] & (data.values["calls"][i] <= 0))
+        if zero.size:
+            j = int(zero[0])
+            raise ValueError(
+                f"{data.task} / {data.condition}: fixed method {data.methods[i]!r} has an episode with policy_calls=0 "
+                f"(seed {int(data.seeds[j])}, steps={int(data.values['steps'][i, j])}); a fixed horizon calls the "
+                "policy at least once per episode that runs a step: drop the empty episodes or fix their records")
+
+
+def omitted_axes(data: CaseData) -> dict[str, str]:
+    """The cost axes a case cannot be placed on, each with the reason (a note for the summary).
+
+    NFE: a policy that leaves ``ChunkOutput.nfe`` at its default 0 reports no NFE. An episode that called
+    the policy but reports 0 NFE leaves the NFE axis out of the whole case: mean costs of 0 are not on a
+    log axis, and mixing reported and unreported NFE would compare methods on different measures.
+    """
+    unreported = data.mask & (data.values["calls"] > 0) & (data.values["nfe"] <= 0)
+    if not unreported.any():
+        return {}
+    if not (data.mask & (data.values["nfe"] > 0)).any():
+        return {"nfe": "no episode reports its NFE (ChunkOutput.nfe left at 0): the NFE axis is left out"}
+    methods = [data.methods[i] for i in np.flatnonzero(unreported.any(axis=1))]
+    return {"nfe": f"episodes of {methods} call the policy but report NFE 0: the NFE axis is left out"}
+
+
 def _ci(samples: np.ndarray) -> list[float] | None:
     finite = samples[np.isfinite(samples)]
     if finite.size < max(10, samples.size // 2):  # too few usable resamples for a percentile interval
@@ -294,8 +323,9 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
 
     Returns:
         ``{"task", "condition", "n_seeds", "curves", "methods", "boot"}``. ``curves[axis]``: the fixed points
-        and the envelope (point estimates); ``curves["null"]``: the random points. ``methods[name]``:
-        ``kind, success, n_exec, <axis> (mean cost), frontier[axis] = {success_at_cost, gap, ci95,
+        and the envelope (point estimates), both empty with an ``"omitted"`` note on an axis of
+        :func:`omitted_axes` (whose ``frontier[axis]`` entries are None); ``curves["null"]``: the random
+        points. ``methods[name]``: ``kind, success, n_exec, <axis> (mean cost), frontier[axis] = {success_at_cost, gap, ci95,
         position}, null (or None), vs_baseline (or None)``. ``boot[name]``: the resampled gaps, (B,) per
         key ``<axis>`` and ``"null"``, for :func:`pool_cases` (not JSON; drop before writing).
     """
@@ -303,6 +333,9 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
     kinds = np.array(data.kinds)
     fixed = np.flatnonzero(kinds == FIXED_KIND)
     random_ = np.flatnonzero(kinds == RANDOM_KIND)
+    _check_fixed_calls(data, fixed)
+    omitted = omitted_axes(data)
+    axes = tuple(axis for axis in AXES if axis not in omitted)
     base = data.methods.index(baseline) if baseline in data.methods else None
     if base is not None and data.kinds[base] != FIXED_KIND:
         base = None  # the paper-style table compares with a fixed horizon only
@@ -321,7 +354,7 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         for k in out:
             out[k][:, idx] = means[k][:, idx]
         if fixed.size:
-            for axis in AXES:
+            for axis in axes:
                 val, where = frontier_at(means[axis][:, fixed], means["success"][:, fixed], means[axis][:, idx])
                 at[axis][:, idx], pos[axis][:, idx] = val, where
                 gap[axis][:, idx] = means["success"][:, idx] - val
@@ -339,8 +372,8 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         row: dict[str, Any] = {"kind": data.kinds[i], "episodes": int(data.mask[i].sum()),
                                "success": float(out["success"][0, i]), "n_exec": float(out["n_exec"][0, i])}
         row.update({axis: float(out[axis][0, i]) for axis in AXES})
-        row["frontier"] = {axis: None if not fixed.size else _gap_entry(at[axis], gap[axis], pos[axis], i,
-                                                                          "success_at_cost") for axis in AXES}
+        row["frontier"] = {axis: None if not fixed.size or axis in omitted else _gap_entry(
+            at[axis], gap[axis], pos[axis], i, "success_at_cost") for axis in AXES}
         row["null"] = None if random_.size < 2 or data.kinds[i] == RANDOM_KIND else _gap_entry(
             at["null"], gap["null"], pos["null"], i, "success_at_n_exec")
         row["vs_baseline"] = None if base is None else {
@@ -351,6 +384,9 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
     point = case_means(data, weights[:1])
     curves: dict[str, Any] = {}
     for axis in AXES:
+        if axis in omitted:
+            curves[axis] = {"fixed_points": [], "envelope": [], "omitted": omitted[axis]}
+            continue
         pts = [{"method": data.methods[i], "cost": float(point[axis][0, i]), "success": float(point["success"][0, i])}
                for i in fixed]
         env = envelope_indices([p["cost"] for p in pts], [p["success"] for p in pts]) if pts else []
