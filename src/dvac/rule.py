@@ -16,6 +16,7 @@ values decide alike; float64 chunks widen the window (never narrowed).
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar
 
@@ -23,7 +24,7 @@ import numpy as np
 
 from ._array import array_namespace, device, host_view, to_numpy
 from ._validate import check_env_ids, is_int, is_real
-from .maths import check_finite, half_dtype, lengths_host, namespace_of, threshold_host
+from .maths import check_finite, check_real, half_dtype, lengths_host, namespace_of, threshold_host
 
 __all__ = ["DVACConfig", "DVAC", "Decision"]
 
@@ -93,6 +94,11 @@ class Decision:
     """V_total = sum_k V(k) per row (float64), the paper's scalar diagnostic."""
 
 
+def _empty_decision() -> Decision:
+    """The decision of an empty batch (variance of shape (0, H)): int64 and float64 arrays of shape (0,)."""
+    return Decision(n_exec=np.zeros(0, dtype=np.int64), tau=np.zeros(0), v_total=np.zeros(0))
+
+
 class DVAC:
     """Batched, per-environment DVAC decision rule.
 
@@ -132,6 +138,7 @@ class DVAC:
         self._steady_slot: int | None = None
         self._scratch: np.ndarray | None = None  # (B, m, H) deviations of the window (never handed out)
         self._high: np.ndarray | None = None  # (B, H + 1) bool, V > tau with a sentinel column
+        self._owner: weakref.ref | None = None  # the executor that bound the rule (see bind)
 
     @classmethod
     def from_config(cls, config: DVACConfig, *, num_envs: int | None = None) -> DVAC:
@@ -171,11 +178,21 @@ class DVAC:
             return self._host.copy()
         return self._xp.asarray(self._host.copy(), device=self._device)
 
-    def bind(self, num_envs: int) -> DVAC:
+    def bind(self, num_envs: int, *, owner: Any = None) -> DVAC:
         """Fix the number of environments of a rule created without one (``DVAC(num_envs=None)``); returns self.
 
-        Executors bind the user's own rule rather than a copy, so ``rule.reset()`` on it keeps working.
+        Executors bind the user's own rule rather than a copy, so ``rule.reset()`` on it keeps working, and
+        pass themselves as ``owner``: a rule holds one rolling window per environment id, so a second
+        executor feeding the same rule would mix its chunks into the first one's windows. Binding to another
+        owner while the first is alive is refused (held weakly: a discarded executor frees its rule).
         """
+        current = None if self._owner is None else self._owner()
+        if owner is not None and current is not None and current is not owner:
+            raise ValueError(
+                f"rule={self!r} is already bound to another {type(current).__name__}: both would feed one "
+                "rolling window per environment; give each executor its own rule (a new dvac.DVAC(...), or "
+                "pass a dvac.DVACConfig and each executor builds its own)"
+            )
         if self.num_envs is None:
             if not is_int(num_envs) or num_envs < 1:
                 raise ValueError(f"num_envs must be an integer >= 1, got num_envs={num_envs!r}")
@@ -185,7 +202,15 @@ class DVAC:
             self._next = np.zeros(self.num_envs, dtype=np.int64)
         elif self.num_envs != num_envs:
             raise ValueError(f"rule was built for num_envs={self.num_envs}, got num_envs={num_envs}")
+        if owner is not None:
+            self._owner = weakref.ref(owner)
         return self
+
+    def __getstate__(self) -> dict[str, Any]:
+        # A weak reference cannot be pickled: a copied or unpickled rule is owned by no executor until bound.
+        state = self.__dict__.copy()
+        state["_owner"] = None
+        return state
 
     def decide(self, variance: Any, env_ids: Any = None) -> np.ndarray:
         """N_exec per row. ``variance``: (b, H), rows of ``env_ids`` (default: all B). Returns int64 (b,)."""
@@ -254,14 +279,9 @@ class DVAC:
         b, horizon = host.shape
         if self._host is not None and self._host.dtype == np.float64 and host.dtype != np.float64:
             host = host.astype(np.float64)  # decide in the window's (wider) precision
-        if self.num_envs is None:
-            if env_ids is not None:
-                raise ValueError("env_ids needs num_envs: pass DVAC(..., num_envs=B) or decide on the full batch first")
-            self.num_envs = b
-            self._counts = np.zeros(b, dtype=np.int64)
-            self._next = np.zeros(b, dtype=np.int64)
-        rows = self._rows(env_ids, b)
         n_max = horizon if self.n_max is None else self.n_max
+        if self.n_min > horizon:  # refused like n_max > H rather than clamped to H in silence
+            raise ValueError(f"n_min must be <= the chunk size H={horizon}, got n_min={self.n_min}")
         if n_max > horizon:
             raise ValueError(f"n_max must be <= the chunk size H={horizon}, got n_max={n_max}")
         if self._host is not None and self._host.shape[2] != horizon:
@@ -269,6 +289,19 @@ class DVAC:
                 f"variance has H={horizon} but earlier chunks had H={self._host.shape[2]}; "
                 "reset() the rule (all environments) first"
             )
+        if self.num_envs is None:
+            if env_ids is not None:
+                raise ValueError("env_ids needs num_envs: pass DVAC(..., num_envs=B) or decide on the full batch first")
+            if b == 0:  # decides nothing, and a batch of no rows fixes no number of environments
+                return _empty_decision()
+            self.num_envs = b
+            self._counts = np.zeros(b, dtype=np.int64)
+            self._next = np.zeros(b, dtype=np.int64)
+        if b == 0:  # no row decides: the windows stay as they are (env_ids, if given, must name no row)
+            if env_ids is not None:
+                self._rows(env_ids, 0)
+            return _empty_decision()
+        rows = self._rows(env_ids, b)
 
         if self.config.adaptive:
             tau = self._adaptive_tau(host, rows)
@@ -302,8 +335,10 @@ class DVAC:
             host = to_numpy(variance)
         if half_dtype(host.dtype):
             host = host.astype(np.float32)  # exact: every 16-bit float is a float32
+        check_real(host, "variance")  # a bool array would pass as variances of 0 and 1
         # min >= 0 rules out NaN (which compares False) and negatives; max < inf then rules out +inf.
-        if not (host.min() >= 0 and host.max() < np.inf):
+        # An empty batch has no value to check (and min() of no values raises).
+        if host.shape[0] and not (host.min() >= 0 and host.max() < np.inf):
             check_finite(host, non_negative=True)  # raises, naming the first bad entry
         if self._kind is not None and not _same_framework(self._kind, type(variance)):
             raise ValueError(
