@@ -9,8 +9,7 @@ import pytest
 
 import dvac
 from dvac.bench.envs import EnvConfig, expert_policy, make_env
-from dvac.bench.hindsight import HindsightOracle, best_candidate
-from dvac.execution.oracle import HindsightConfig
+from dvac.execution.oracle import HindsightConfig, HindsightOracle, best_candidate
 
 
 def _same(a, b) -> bool:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import dvac
-from dvac.execution import parse_method
+from dvac.execution import Needs, parse_method
 from dvac.execution.bid import BIDConfig, BIDExecutor, backward_coherence, forward_contrast
 
 
@@ -98,12 +98,14 @@ def test_names_and_build():
     for name in ("bid-N4-n4", "bid-N8-n2-fwd", "bid-N4-n4-decay0.5"):
         assert parse_method(name).name == name
     spec = parse_method("bid-N4-n4-fwd")
-    assert spec.config.needs_weak_policy and spec.strategy(16)["cost"]["samples_per_query"] == 8
-    with pytest.raises(ValueError, match="weak policy"):
+    assert spec.needs == Needs(weak_policy=True, samples=4) and spec.strategy(16)["cost"]["samples_per_query"] == 8
+    assert parse_method("bid-N4-n4").needs == Needs(samples=4)
+    with pytest.raises(ValueError, match=r"'bid-N4-n4-fwd' needs BuildContext.weak_policy \(a weaker chunk policy"):
         spec.build_executor(OffsetSamples([0.0]), 1)
-    policy = OffsetSamples([0.0])
-    policy.weak_policy = OffsetSamples([1.0])
-    assert spec.build_executor(policy, 2).weak_policy is policy.weak_policy
+    weak = OffsetSamples([1.0])
+    assert spec.build_executor(OffsetSamples([0.0]), 2, weak_policy=weak).weak_policy is weak
+    # a weak policy given to a method that did not declare it never reaches its build
+    assert parse_method("bid-N4-n4").build_executor(OffsetSamples([0.0]), 2, weak_policy=weak).weak_policy is None
     with pytest.raises(ValueError, match="chunk size"):
         parse_method("bid-N4-n20").check_chunk_size(16)
     with pytest.raises(ValueError, match="samples"):

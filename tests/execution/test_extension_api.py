@@ -75,7 +75,7 @@ def test_samples_protocol_and_costs():
 
 def test_calls_policy_noise_step_and_reset_seeds():
     ex = dvac.FixedHorizon(ScriptedPlan(index_plan(8)), 3, num_envs=2)
-    assert ex.calls_policy.tolist() == [True, True] and ex.needs_chunk.tolist() == [True, True]
+    assert ex.calls_policy.tolist() == [True, True]
     ex.act(step_obs(2, 0))
     assert ex.calls_policy.tolist() == [False, False] and ex.noise_step.tolist() == [1, 1]
     ex.reset([1], seeds=[42])

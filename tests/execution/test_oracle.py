@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dvac.execution import parse_method
-from dvac.execution.oracle import HindsightConfig, ShadowOracle
+from dvac.execution import Needs, Simulator, parse_method
+from dvac.execution.oracle import HindsightConfig, HindsightOracle, ShadowOracle
 from execution.scripted import ScriptedPlan, step_obs
 
 
@@ -87,9 +87,24 @@ def test_hindsight_family_names_checks_and_needs_the_benchmark():
     assert spec.strategy(16)["candidates"] == [1, 2, 4, 8, 16]
     with pytest.raises(ValueError, match="chunk size H=8"):
         spec.check_chunk_size(8)
-    with pytest.raises(ValueError, match="simulator"):
+    with pytest.raises(ValueError, match=r"'oracle-hindsight' needs BuildContext.simulator \(snapshots"):
         spec.build_executor(ScriptedPlan(world_plan(), horizon=16, action_dim=1), 1)
     with pytest.raises(ValueError, match="horizon"):
         HindsightConfig(horizon=8)  # shorter than the longest candidate
     with pytest.raises(ValueError, match="distinct"):
         HindsightConfig(candidates=(1, 1))
+
+
+def test_hindsight_family_declares_the_simulator_and_builds_with_it():
+    assert parse_method("oracle-hindsight").needs == Needs(simulator=True)
+    assert parse_method("oracle-hindsight-h16-k3").needs == Needs(simulator=True, max_seeds=3)
+    policy, lookahead = ScriptedPlan(world_plan(), horizon=16, action_dim=1), ScriptedPlan(world_plan(), horizon=16, action_dim=1)
+    made = []
+    sim = Simulator(state_of=lambda env: ("state", env), make_env=lambda: made.append(1), noise_for=lambda seed, step: None,
+                    lookahead_policy=lookahead, task_index=3)
+    ex = parse_method("oracle-hindsight-h16").build_executor(policy, 2, simulator=sim)
+    assert isinstance(ex, HindsightOracle) and ex.num_envs == 2 and ex.config == HindsightConfig(horizon=16)
+    assert ex.policy is policy and ex.lookahead_policy is lookahead and ex.task_index == 3
+    assert ex.state_of(1) == ("state", 1) and made == []  # look-ahead envs are made at the first decision
+    with pytest.raises(ValueError, match="does not simulate inference delay, got latency=2"):
+        parse_method("oracle-hindsight-h16").build_executor(policy, 2, simulator=sim, latency=2)

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 import dvac
-from dvac.execution import MethodSpec, parse_method
+from dvac.execution import BuildContext, MethodSpec, parse_method
 from dvac.records import episode_record, read_jsonl, trace_entry, write_episodes
 
 from .rundir import check_recorded, checkpoint_document, episode_fingerprint, weights_sha256
@@ -178,7 +178,8 @@ def run_unit(
     cfg = EvalConfig(**unit.eval)
     torch.set_num_threads(cfg.torch_threads)
     method = parse_method(unit.method)
-    unit = _seeds_for(method, unit)  # oracle-hindsight-k<K>: the first K seeds only (it is expensive)
+    needs = method.needs
+    unit = _seeds_for(method, unit)  # an expensive method may declare that it runs the first K seeds only
     env_config = EnvConfig(task=unit.task, condition=unit.condition, **unit.env)
     path = episodes_path(
         unit.run_dir, env_config.task, unit.condition, method.name, unit.train_seed
@@ -203,17 +204,21 @@ def run_unit(
     horizon, action_dim = policy.chunk_size, policy.action_dim
 
     num_envs = min(cfg.num_envs, len(todo))
-    if getattr(method.config, "needs_weak_policy", False):  # bid-...-fwd: an early checkpoint of the same run
-        policy.weak_policy = _weak_policy(unit.checkpoint, cfg.num_steps, tail)
-    if method.kind == "oracle-hindsight":  # snapshots and look-ahead rollouts: the simulator in this process
-        from .hindsight import build_hindsight
+    # The method gets what it declared: an early checkpoint of the same run, the simulator's snapshots
+    # (which need the environments in this process, not in env worker processes).
+    weak = _weak_policy(unit.checkpoint, cfg.num_steps, tail) if needs.weak_policy else None
+    envs = make_env_batch(env_config, num_envs, 0 if needs.simulator else cfg.env_workers)
+    try:
+        simulator = None
+        if needs.simulator:
+            from .hindsight import rollout_simulator
 
-        envs = make_env_batch(env_config, num_envs, 0)
-        executor = build_hindsight(method.config, policy, envs, env_config, num_envs=num_envs,
-                                   task_index=task_index, latency=cfg.latency_steps)
-    else:
-        executor = method.build_executor(policy, num_envs, latency=cfg.latency_steps)
-        envs = make_env_batch(env_config, num_envs, cfg.env_workers)
+            simulator = rollout_simulator(policy, envs, env_config, task_index=task_index)
+        executor = method.build(policy, BuildContext(num_envs=num_envs, record=True, latency=cfg.latency_steps,
+                                                     weak_policy=weak, simulator=simulator))
+    except BaseException:
+        envs.close()
+        raise
     policy.return_estimates = executor.needs_estimates  # e.g. per-dimension variance weights
     obs = np.zeros((num_envs, envs.observation_dim))
     prev_obs = np.zeros_like(obs)
@@ -277,7 +282,7 @@ def run_unit(
                     start(slot)
     finally:
         envs.close()
-        if hasattr(executor, "close"):  # the hindsight oracle's look-ahead envs
+        if hasattr(executor, "close"):  # e.g. an oracle's look-ahead envs
             executor.close()
     return UnitResult(
         unit.key, new_records, len(unit.seeds), successes, total_calls, total_inference
@@ -374,8 +379,9 @@ def _write_episode(path: Path, record: dict[str, Any]) -> None:
 
 
 def _seeds_for(method: MethodSpec, unit: WorkUnit) -> WorkUnit:
-    """The unit restricted to the method's first ``max_seeds`` seeds (``oracle-hindsight-k<K>``), else as is."""
-    limit = getattr(method.config, "max_seeds", None)
+    """The unit restricted to the first ``Needs.max_seeds`` seeds the method declares (e.g.
+    ``oracle-hindsight-k<K>``), else as is."""
+    limit = method.needs.max_seeds
     if limit is None or len(unit.seeds) <= limit:
         return unit
     return dataclasses.replace(unit, seeds=tuple(unit.seeds[:limit]))
@@ -385,14 +391,14 @@ def _weak_dir(checkpoint: str) -> Path:
     """``<checkpoint>/weak``, the weak policy of BID's forward contrast (TrainConfig.weak_checkpoint_at)."""
     weak_dir = Path(checkpoint) / "weak"  # dvac.bench.train.WEAK_CHECKPOINT_DIR (not imported: no torch here)
     if not (weak_dir / "config.json").is_file():
-        raise ValueError(f"the forward-contrast BID methods need a weak checkpoint at {weak_dir}: train with "
+        raise ValueError(f"methods that need a weak policy (the forward-contrast BID) need a weak checkpoint at {weak_dir}: train with "
                          "TrainConfig.weak_checkpoint_at (e.g. the preset's train={'weak_checkpoint_at': 0.2})")
     return weak_dir
 
 
 def _weak_fingerprint(method: MethodSpec, checkpoint: str) -> dict[str, Any]:
     """The weak weights' hash for methods that use them (the final weights do not tell which weak ones)."""
-    if not getattr(method.config, "needs_weak_policy", False):
+    if not method.needs.weak_policy:
         return {}
     return {"weak_weights_sha256": weights_sha256(_weak_dir(checkpoint))}
 

@@ -14,9 +14,11 @@ and ``reset(env_ids=None, seeds=None)``, so fixed horizons, DVAC and its peers s
     disagreement.py   Disagreement: replan by agreement with the old plan's remainder
     multi_sample.py   SpreadExecutor: S samples per call, cut where their spread rises (AutoHorizon / AAC)
     bid.py            BIDExecutor: bidirectional decoding, the sample most coherent with the old plan
-    oracle.py         ShadowOracle (a shadow call every step) and the hindsight oracle's family (headroom;
-                      the hindsight look-ahead needs the simulator: dvac.bench.hindsight)
-    registry.py       method names (``fixed-8``, ``dvac-alpha2``, ``te-m0.01``) <-> strategies
+    oracle.py         ShadowOracle (a shadow call every step) and HindsightOracle (simulated look-aheads):
+                      headroom, not deployable
+    context.py        what a family declares it needs (Needs) and what its build gets (BuildContext, Simulator)
+    registry.py       the one list of families: method names (``fixed-8``, ``dvac-alpha2``, ``te-m0.01``)
+                      <-> strategies, their roles and needs
 """
 
 from .adaptive import DVACExecutor
@@ -30,25 +32,38 @@ from .base import (
     take_rows,
 )
 from .bid import BIDExecutor
+from .context import DEPLOYABLE, FIXED, NULL_MODEL, ORACLE, ROLES, BuildContext, Needs, Simulator
 from .disagreement import Disagreement
 from .dvac_variants import DVACVariant, DVACVariantConfig
 from .ensemble import TemporalEnsemble
 from .fixed import FixedHorizon
 from .multi_sample import SpreadExecutor
-from .oracle import ShadowOracle
+from .oracle import HindsightOracle, ShadowOracle
 from .random_length import RandomLength
 from .registry import (
+    FAMILIES,
     FixedConfig,
     MethodSpec,
     StrategyFamily,
     default_methods,
     families,
+    kind_role,
+    method_syntaxes,
     parse_method,
     register,
+    registered,
+    unregister,
 )
 from .speed import SpeedCut
 
 __all__ = [
+    "DEPLOYABLE",
+    "FAMILIES",
+    "FIXED",
+    "NULL_MODEL",
+    "ORACLE",
+    "ROLES",
+    "BuildContext",
     "ChunkExecutor",
     "ChunkOutput",
     "ChunkPolicy",
@@ -60,10 +75,13 @@ __all__ = [
     "Disagreement",
     "FixedConfig",
     "FixedHorizon",
+    "HindsightOracle",
     "MethodSpec",
+    "Needs",
     "Plan",
     "RandomLength",
     "ShadowOracle",
+    "Simulator",
     "SpeedCut",
     "SpreadExecutor",
     "StrategyFamily",
@@ -71,7 +89,11 @@ __all__ = [
     "batch_size",
     "default_methods",
     "families",
+    "kind_role",
+    "method_syntaxes",
     "parse_method",
     "register",
+    "registered",
     "take_rows",
+    "unregister",
 ]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -9,8 +10,10 @@ import numpy as np
 
 from ..rule import DVAC, DVACConfig
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord
+from .context import DEPLOYABLE, BuildContext, Needs
+from .naming import NUMBER, format_number
 
-__all__ = ["DVACExecutor"]
+__all__ = ["DVACExecutor", "DVACFamily"]
 
 
 class DVACExecutor(ChunkExecutor):
@@ -46,3 +49,58 @@ class DVACExecutor(ChunkExecutor):
 
     def __repr__(self) -> str:
         return f"DVACExecutor({self.rule!r})"
+
+
+# Name suffix -> DVACConfig field, for the parameters that differ from the paper's defaults.
+_DVAC_SUFFIXES = (("L", "tail"), ("m", "window"), ("nmin", "n_min"), ("nmax", "n_max"))
+
+
+class DVACFamily:
+    """``dvac-alphaA`` / ``dvac-tauT``, the paper's rule (:class:`dvac.DVACConfig`)."""
+
+    kind = "dvac"
+    role = DEPLOYABLE
+    syntax = ("'dvac-alphaA' (e.g. dvac-alpha2) or 'dvac-tauT' (e.g. dvac-tau0.01), "
+              "optionally with -L<tail> -m<window> -nmin<n> -nmax<n>")
+    examples = ("dvac-alpha2", "dvac-tau0.01", "dvac-alpha2-L3-m10-nmax8")
+    _alpha = re.compile(rf"^dvac-alpha({NUMBER})$")
+    _tau = re.compile(rf"^dvac-tau({NUMBER})$")
+
+    def parse(self, name: str) -> DVACConfig | None:
+        if not name.startswith("dvac-"):
+            return None
+        options: dict[str, Any] = {}
+        for key, attr in _DVAC_SUFFIXES:
+            if match := re.search(rf"-{key}(\d+)(?=-|$)", name):
+                options[attr] = int(match.group(1))
+        head = re.sub(r"-(L|m|nmin|nmax)\d+(?=-|$)", "", name)
+        if m := self._alpha.match(head):
+            return DVACConfig(alpha=float(m.group(1)), **options)
+        if m := self._tau.match(head):
+            return DVACConfig(tau=float(m.group(1)), **options)
+        return None
+
+    def name(self, rule: DVACConfig) -> str:
+        default = DVACConfig()
+        base = f"dvac-alpha{format_number(rule.alpha)}" if rule.adaptive else f"dvac-tau{format_number(rule.tau)}"
+        extras = [f"{key}{getattr(rule, attr)}" for key, attr in _DVAC_SUFFIXES
+                  if getattr(rule, attr) != getattr(default, attr)]
+        return "-".join([base, *extras])
+
+    def strategy(self, rule: DVACConfig, chunk_size: int) -> dict[str, Any]:
+        """alpha is null under a fixed tau; N_max is resolved to H when None."""
+        d = rule.to_dict()
+        if not rule.adaptive:
+            d["alpha"] = None
+        d["n_max"] = chunk_size if d["n_max"] is None else d["n_max"]
+        return {"kind": "dvac", **d}
+
+    def check(self, rule: DVACConfig, chunk_size: int) -> None:
+        if rule.n_max is not None and rule.n_max > chunk_size:
+            raise ValueError(f"method {self.name(rule)!r} has N_max={rule.n_max} > the policy's chunk size H={chunk_size}")
+
+    def needs(self, rule: DVACConfig) -> Needs:
+        return Needs()
+
+    def build(self, rule: DVACConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        return DVACExecutor(policy, rule, num_envs=context.num_envs, record=context.record)

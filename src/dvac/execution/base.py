@@ -145,8 +145,6 @@ class ChunkExecutor:
         """(B,) bool: environments whose next ``act`` queries the policy (the rollout supplies noise for these)."""
         return self._due() & ~self._in_flight
 
-    needs_chunk = calls_policy  # the former name
-
     @property
     def noise_step(self) -> np.ndarray:
         """(B,) int64: the control step whose flow noise each row's next query uses (default: its current step).

@@ -33,6 +33,7 @@ import numpy as np
 from .._array import to_numpy
 from .._validate import require_bool, require_float, require_int
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord, Plan
+from .context import DEPLOYABLE, BuildContext, Needs
 from .naming import NUMBER, format_number
 
 __all__ = ["BIDConfig", "BIDExecutor", "BIDFamily", "backward_coherence", "forward_contrast"]
@@ -86,11 +87,6 @@ class BIDConfig:
         require_int("n", self.n, low=1)
         require_bool("forward", self.forward)
         require_float("decay", self.decay, positive=True, high=1.0)
-
-    @property
-    def needs_weak_policy(self) -> bool:
-        """True when the executor needs ``policy.weak_policy`` (the benchmark attaches an early checkpoint)."""
-        return self.forward
 
 
 class BIDExecutor(ChunkExecutor):
@@ -157,6 +153,8 @@ class BIDFamily:
     """``bid-N<N>[-n<n>][-fwd][-decay<beta>]`` (canonical: ``bid-N4-n4``, ``bid-N4-n4-fwd``)."""
 
     kind = "bid"
+    role = DEPLOYABLE
+    examples = ("bid-N4-n4", "bid-N4-n4-fwd", "bid-N2-n8-decay0.9")
     syntax = "'bid-N<N>-n<n>' or 'bid-N<N>-n<n>-fwd' (e.g. bid-N4-n4), optionally -decay<beta>"
     _pattern = re.compile(rf"^bid-N(\d+)(?:-n(?P<n>\d+))?(?P<fwd>-fwd)?(?:-decay(?P<decay>{NUMBER}))?$")
 
@@ -186,9 +184,11 @@ class BIDFamily:
         if config.n > chunk_size:
             raise ValueError(f"method {self.name(config)!r} executes n={config.n} > the policy's chunk size H={chunk_size}")
 
-    def build(self, config: BIDConfig, policy: ChunkPolicy, *, num_envs: int, record: bool) -> ChunkExecutor:
-        weak = getattr(policy, "weak_policy", None) if config.forward else None
-        if config.forward and weak is None:
-            raise ValueError(f"method {self.name(config)!r} needs a weak policy: give the policy a 'weak_policy' "
-                             "attribute (the benchmark loads <checkpoint>/weak, saved with TrainConfig.weak_checkpoint_at)")
-        return BIDExecutor(policy, config, weak_policy=weak, num_envs=num_envs, record=record)
+    def needs(self, config: BIDConfig) -> Needs:
+        """The forward contrast needs the weak policy (the benchmark loads <checkpoint>/weak, saved with
+        TrainConfig.weak_checkpoint_at)."""
+        return Needs(weak_policy=config.forward, samples=config.samples)
+
+    def build(self, config: BIDConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        return BIDExecutor(policy, config, weak_policy=context.weak_policy, num_envs=context.num_envs,
+                           record=context.record)

@@ -27,6 +27,7 @@ import numpy as np
 from .._array import to_numpy
 from .._validate import is_int, require_float, require_int
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord, Plan
+from .context import DEPLOYABLE, BuildContext, Needs
 from .naming import NUMBER, format_number
 
 __all__ = ["Disagreement", "DisagreeConfig", "DisagreeFamily", "chunk_disagreement"]
@@ -102,7 +103,11 @@ class DisagreeConfig:
 
 
 class DisagreeFamily:
+    """``disagree-eps<E>`` / ``disagree-s<S>-eps<E>``."""
+
     kind = "disagree"
+    role = DEPLOYABLE
+    examples = ("disagree-eps0.05", "disagree-s4-eps0.05", "disagree-eps0.1-n4")
     syntax = "'disagree-epsE' or 'disagree-sS-epsE' (e.g. disagree-eps0.05, disagree-s4-eps0.05), optionally -n<first>"
     _pattern = re.compile(rf"^disagree-(?:s(\d+)-)?eps({NUMBER})(?:-n(\d+))?$")
 
@@ -127,6 +132,9 @@ class DisagreeFamily:
             if value is not None and value > chunk_size:
                 raise ValueError(f"method {self.name(config)!r} has {what}={value} > the policy's chunk size H={chunk_size}")
 
-    def build(self, config: DisagreeConfig, policy: ChunkPolicy, *, num_envs: int, record: bool) -> ChunkExecutor:
+    def needs(self, config: DisagreeConfig) -> Needs:
+        return Needs()
+
+    def build(self, config: DisagreeConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
         return Disagreement(policy, config.eps, period=config.period, n_first=config.n_first,
-                            num_envs=num_envs, record=record)
+                            num_envs=context.num_envs, record=context.record)

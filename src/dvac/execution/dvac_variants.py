@@ -30,6 +30,7 @@ from .._array import to_numpy
 from .._validate import is_int, is_real
 from ..maths import check_finite, tail_variance
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord, Plan
+from .context import DEPLOYABLE, BuildContext, Needs
 from .naming import NUMBER, format_number
 
 __all__ = ["DVACVariant", "DVACVariantConfig", "DVACVariantFamily", "smooth_indices", "first_run", "gripper_flip_index"]
@@ -221,7 +222,12 @@ _SUFFIXES = (("L", "tail"), ("m", "window"), ("nmin", "n_min"), ("nmax", "n_max"
 
 
 class DVACVariantFamily:
+    """DVAC variants; the plain paper rule (alpha or tau without a modifier) is :class:`~dvac.execution.adaptive.DVACFamily`'s."""
+
     kind = "dvac-variant"
+    role = DEPLOYABLE
+    examples = ("dvac-alpha2-hyst2", "dvac-alpha2-smooth3", "dvac-q0.9", "dvac-z2", "dvac-alpha2-grip",
+                "dvac-alpha2-nogrip", "dvac-tau0.01-hyst3-L3")
     syntax = ("'dvac-alphaA|tauT|qQ|zZ' with modifiers -hyst<C> -smooth<W> -grip -nogrip (e.g. dvac-alpha2-hyst2, "
               "dvac-q0.9, dvac-z2, dvac-alpha2-nogrip), optionally -L<tail> -m<window> -nmin<n> -nmax<n>")
     _head = re.compile(rf"^dvac-(alpha|tau|q|z)({NUMBER})$")
@@ -241,6 +247,8 @@ class DVACVariantFamily:
         if not m:
             return None
         threshold = {v: k for k, v in _THRESHOLDS.items()}[m.group(1)]
+        if threshold in ("alpha", "tau") and not {"hysteresis", "smooth", "gripper", "nogrip"} & set(options):
+            return None  # the paper's rule, named by the dvac family
         return DVACVariantConfig(threshold=threshold, value=float(m.group(2)), **options)
 
     def name(self, c: DVACVariantConfig) -> str:
@@ -261,5 +269,8 @@ class DVACVariantFamily:
             if value is not None and value > chunk_size:
                 raise ValueError(f"method {self.name(c)!r} has {what}={value} > the policy's chunk size H={chunk_size}")
 
-    def build(self, c: DVACVariantConfig, policy: ChunkPolicy, *, num_envs: int, record: bool) -> ChunkExecutor:
-        return DVACVariant(policy, c, num_envs=num_envs, record=record)
+    def needs(self, c: DVACVariantConfig) -> Needs:
+        return Needs()
+
+    def build(self, c: DVACVariantConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        return DVACVariant(policy, c, num_envs=context.num_envs, record=context.record)

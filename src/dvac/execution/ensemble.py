@@ -22,6 +22,7 @@ import numpy as np
 
 from .._validate import require_float
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord
+from .context import DEPLOYABLE, BuildContext, Needs
 from .naming import NUMBER, format_number
 
 __all__ = ["TemporalEnsemble", "TEConfig", "TEFamily", "ensemble_weights"]
@@ -104,8 +105,12 @@ class TEConfig:
 
 
 class TEFamily:
+    """``te-m<M>``."""
+
     kind = "te"
+    role = DEPLOYABLE
     syntax = "'te-mM' (temporal ensembling, e.g. te-m0.01)"
+    examples = ("te-m0.01",)
     _pattern = re.compile(rf"^te-m({NUMBER})$")
 
     def parse(self, name: str) -> TEConfig | None:
@@ -121,5 +126,8 @@ class TEFamily:
     def check(self, config: TEConfig, chunk_size: int) -> None:
         return None
 
-    def build(self, config: TEConfig, policy: ChunkPolicy, *, num_envs: int, record: bool) -> ChunkExecutor:
-        return TemporalEnsemble(policy, config.m, num_envs=num_envs, record=record)
+    def needs(self, config: TEConfig) -> Needs:
+        return Needs()
+
+    def build(self, config: TEConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        return TemporalEnsemble(policy, config.m, num_envs=context.num_envs, record=context.record)

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from .._validate import require_int
+from .._validate import is_int, require_int
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord
+from .context import FIXED, BuildContext, Needs
 
-__all__ = ["FixedHorizon"]
+__all__ = ["FixedConfig", "FixedFamily", "FixedHorizon"]
 
 
 class FixedHorizon(ChunkExecutor):
@@ -39,3 +42,45 @@ class FixedHorizon(ChunkExecutor):
 
     def __repr__(self) -> str:
         return f"FixedHorizon(n={self.n}, num_envs={self.num_envs})"
+
+
+@dataclass(frozen=True)
+class FixedConfig:
+    """A fixed receding horizon."""
+
+    n: int
+    """Actions executed from every chunk (>= 1, <= H)."""
+
+    def __post_init__(self) -> None:
+        if not is_int(self.n) or self.n < 1:
+            raise ValueError(f"a fixed method needs n >= 1, got n={self.n!r}")
+
+
+class FixedFamily:
+    """``fixed-N``."""
+
+    kind = "fixed"
+    role = FIXED
+    syntax = "'fixed-N' (e.g. fixed-8)"
+    examples = ("fixed-8",)
+    _pattern = re.compile(r"^fixed-(\d+)$")
+
+    def parse(self, name: str) -> FixedConfig | None:
+        m = self._pattern.match(name)
+        return FixedConfig(n=int(m.group(1))) if m else None
+
+    def name(self, config: FixedConfig) -> str:
+        return f"fixed-{config.n}"
+
+    def strategy(self, config: FixedConfig, chunk_size: int) -> dict[str, Any]:
+        return {"kind": "fixed", "n": config.n}
+
+    def check(self, config: FixedConfig, chunk_size: int) -> None:
+        if config.n > chunk_size:
+            raise ValueError(f"method {self.name(config)!r} executes n={config.n} > the policy's chunk size H={chunk_size}")
+
+    def needs(self, config: FixedConfig) -> Needs:
+        return Needs()
+
+    def build(self, config: FixedConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        return FixedHorizon(policy, config.n, num_envs=context.num_envs, record=context.record)

@@ -32,6 +32,7 @@ from .._array import to_numpy
 from .._validate import require_int
 from ..rule import DVAC, DVACConfig
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord, Plan
+from .context import DEPLOYABLE, BuildContext, Needs
 from .naming import NUMBER, format_number
 
 __all__ = ["SpreadConfig", "SpreadExecutor", "SpreadFamily", "elbow_length", "sample_spread"]
@@ -148,6 +149,8 @@ class SpreadFamily:
     ``-nmin<n>`` / ``-nmax<n>``."""
 
     kind = "spread"
+    role = DEPLOYABLE
+    examples = ("spread-S4-tau0.01", "spread-S4-alpha2", "spread-S4-elbow", "spread-S8-alpha1-m3-nmin2-nmax12")
     syntax = ("'spread-S<S>-tau<T>', 'spread-S<S>-alpha<A>[-m<window>]' or 'spread-S<S>-elbow' "
               "(e.g. spread-S4-tau0.01), optionally -nmin<n> -nmax<n>")
     _pattern = re.compile(
@@ -198,5 +201,8 @@ class SpreadFamily:
         if config.n_min > chunk_size:
             raise ValueError(f"method {self.name(config)!r} has N_min={config.n_min} > the policy's chunk size H={chunk_size}")
 
-    def build(self, config: SpreadConfig, policy: ChunkPolicy, *, num_envs: int, record: bool) -> ChunkExecutor:
-        return SpreadExecutor(policy, config, num_envs=num_envs, record=record)
+    def needs(self, config: SpreadConfig) -> Needs:
+        return Needs(samples=config.samples)
+
+    def build(self, config: SpreadConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        return SpreadExecutor(policy, config, num_envs=context.num_envs, record=context.record)

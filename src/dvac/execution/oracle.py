@@ -16,15 +16,37 @@
   trigger is the observation's effect alone. ``policy_calls`` counts adoptions; ``queries`` and ``nfe`` count
   every shadow query. Signal recorded per query: ``shadow_divergence`` (None when the queue was empty).
 
-* ``oracle-hindsight`` (its family is here; the executor needs the simulator and lives in
-  :mod:`dvac.bench.hindsight`): at each decision, snapshot the simulator, roll out every candidate
-  N_exec in {1, 2, 4, 8, 16} for a short look-ahead and commit to the best one. See :class:`HindsightConfig`.
+* ``oracle-hindsight`` (:class:`HindsightOracle`, it needs the simulator: :class:`~dvac.execution.Simulator`,
+  which the benchmark's ``run_unit`` supplies): at a decision of environment e at step t (the committed chunk
+  c planned from the observation at t, as every method plans it):
+
+  1. snapshot e's simulator (``Simulator.state_of``; the benchmark's is
+     :meth:`dvac.bench.envs.MetaWorldEnv.get_state`: MuJoCo state plus the env's episode state, so a restored
+     copy continues bit-identically);
+  2. for every candidate N in ``HindsightConfig.candidates`` (1, 2, 4, 8, 16), restore the snapshot into a
+     look-ahead env of its own, execute c[0:N], then continue with fixed-``continuation`` (c) replanning on
+     the decision's grid until step t + ``horizon`` or the episode's end: a replan at t + N, then at every
+     t + j*c after it (the first continuation chunk runs up to the next grid step; for N a multiple of c this
+     is plain fixed-c). So the candidates differ only in when the first replan comes, and their later queries
+     fall on the same steps: they get the rollout's noise of (layout seed, absolute step), the same for every
+     candidate (common random numbers), in one batched call per step;
+  3. commit to the best candidate (:func:`best_candidate`): success within the look-ahead first (earlier is
+     better), else the higher reward (MetaWorld's shaped task progress, 0..10) at the look-ahead's last
+     step; exact ties go to the larger N (fewer calls). The live env then executes c[0:N*], exactly what the
+     winning look-ahead executed first.
+
+  Cost: ``policy_calls`` counts the committed calls only; ``nfe``, ``queries`` and ``samples`` also count
+  every look-ahead query (M per candidate row). Signals recorded per decision: ``lookahead_success_step``
+  (per candidate, None when it did not succeed) and ``lookahead_reward``. The look-ahead may use its own
+  policy adapter (``Simulator.lookahead_policy``, e.g. without the evaluation's fixed-size batch padding,
+  which only buys batch-independence the look-ahead does not need: its batches depend on the env's own
+  state alone).
 """
 
 from __future__ import annotations
 
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -33,9 +55,11 @@ import numpy as np
 from .._array import to_numpy
 from .._validate import require_float, require_int
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord, Plan
+from .context import ORACLE, BuildContext, Needs
 from .naming import NUMBER, format_number
 
-__all__ = ["HindsightConfig", "HindsightFamily", "ShadowConfig", "ShadowFamily", "ShadowOracle"]
+__all__ = ["HindsightConfig", "HindsightFamily", "HindsightOracle", "ShadowConfig", "ShadowFamily", "ShadowOracle",
+           "best_candidate"]
 
 
 @dataclass(frozen=True)
@@ -88,6 +112,8 @@ class ShadowFamily:
     """``oracle-shadow-eps<E>``."""
 
     kind = "oracle-shadow"
+    role = ORACLE
+    examples = ("oracle-shadow-eps0.05",)
     syntax = "'oracle-shadow-eps<E>' (e.g. oracle-shadow-eps0.05)"
     _pattern = re.compile(rf"^oracle-shadow-eps({NUMBER})$")
 
@@ -106,8 +132,11 @@ class ShadowFamily:
     def check(self, config: ShadowConfig, chunk_size: int) -> None:
         """Any chunk size works."""
 
-    def build(self, config: ShadowConfig, policy: ChunkPolicy, *, num_envs: int, record: bool) -> ChunkExecutor:
-        return ShadowOracle(policy, config.eps, num_envs=num_envs, record=record)
+    def needs(self, config: ShadowConfig) -> Needs:
+        return Needs()
+
+    def build(self, config: ShadowConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        return ShadowOracle(policy, config.eps, num_envs=context.num_envs, record=context.record)
 
 
 # ----------------------------------------------------------------------------------------- hindsight
@@ -116,7 +145,7 @@ HINDSIGHT_CANDIDATES = (1, 2, 4, 8, 16)
 
 @dataclass(frozen=True)
 class HindsightConfig:
-    """The hindsight oracle (run by :mod:`dvac.bench.hindsight`, which has the simulator).
+    """The hindsight oracle (:class:`HindsightOracle`; it needs the simulator).
 
     At a decision at step t (the committed chunk c planned from the observation at t), for every candidate
     N in ``candidates``: restore the simulator snapshot of step t, execute c[0:N], replan at t + N, then keep
@@ -155,6 +184,8 @@ class HindsightFamily:
     """``oracle-hindsight[-h<horizon>][-c<continuation>][-k<first K seeds>]``."""
 
     kind = "oracle-hindsight"
+    role = ORACLE
+    examples = ("oracle-hindsight", "oracle-hindsight-k10", "oracle-hindsight-h16-c2-k1")
     syntax = "'oracle-hindsight' optionally -h<look-ahead steps> -c<continuation n> -k<first K seeds> (e.g. oracle-hindsight-k10)"
     _pattern = re.compile(r"^oracle-hindsight(?:-h(?P<h>\d+))?(?:-c(?P<c>\d+))?(?:-k(?P<k>\d+))?$")
 
@@ -189,6 +220,158 @@ class HindsightFamily:
             raise ValueError(f"method {self.name(config)!r} needs candidates {list(config.candidates)} and continuation "
                              f"{config.continuation} <= the policy's chunk size H={chunk_size}")
 
-    def build(self, config: HindsightConfig, policy: ChunkPolicy, *, num_envs: int, record: bool) -> ChunkExecutor:
-        raise ValueError(f"method {self.name(config)!r} needs the simulator (snapshots and look-ahead rollouts): "
-                         "it runs only in the benchmark (dvac.bench.evaluate.run_unit / dvac.bench.hindsight)")
+    def needs(self, config: HindsightConfig) -> Needs:
+        """Snapshots and look-ahead rollouts need the simulator; ``-k<K>`` runs the first K seeds only."""
+        return Needs(simulator=True, max_seeds=config.max_seeds)
+
+    def build(self, config: HindsightConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        sim = context.simulator
+        return HindsightOracle(policy, config, state_of=sim.state_of, make_env=sim.make_env, noise_for=sim.noise_for,
+                               lookahead_policy=sim.lookahead_policy, task_index=sim.task_index,
+                               num_envs=context.num_envs, record=context.record)
+
+
+def best_candidate(candidates: Sequence[int], success_step: Sequence[int | None], reward: Sequence[float]) -> int:
+    """Index of the winning candidate: max of (succeeded, -success step, final reward, N), lexicographically."""
+    def key(i: int) -> tuple[bool, int, float, int]:
+        step = success_step[i]
+        return (step is not None, -(step if step is not None else 0), float(reward[i]), int(candidates[i]))
+
+    return max(range(len(candidates)), key=key)
+
+
+class HindsightOracle(ChunkExecutor):
+    """Commit, at each decision, to the candidate N_exec whose simulated look-ahead ends best.
+
+    Args:
+        policy: the chunk policy of the committed queries.
+        config: the oracle's :class:`~dvac.execution.oracle.HindsightConfig`.
+        state_of: ``state_of(env_id) -> snapshot`` of environment env_id's live simulator, now.
+        make_env: builds one look-ahead env (same task and condition) with ``set_state(snapshot)``,
+            ``step(a) -> (obs, reward, terminated, truncated, info)`` (``info["success"]``), ``episode_seed``
+            and ``elapsed_steps``; one per candidate is built at the first decision.
+        noise_for: ``noise_for(seed, step) -> (H, A)`` flow noise, the rollout's own.
+        lookahead_policy: the policy of the look-ahead queries (default: ``policy``).
+        task_index: task id passed to a multi-task policy's look-ahead queries (None: single task).
+    """
+
+    counts_actions = True
+
+    def __init__(self, policy: ChunkPolicy, config: HindsightConfig, *, state_of: Callable[[int], Any],
+                 make_env: Callable[[], Any], noise_for: Callable[[int, int], np.ndarray],
+                 lookahead_policy: ChunkPolicy | None = None, task_index: int | None = None, num_envs: int = 1,
+                 record: bool = False, on_decision: Callable[[DecisionRecord], None] | None = None) -> None:
+        if not isinstance(config, HindsightConfig):
+            raise ValueError(f"config must be a HindsightConfig, got {type(config).__name__}")
+        super().__init__(policy, num_envs=num_envs, record=record, on_decision=on_decision)
+        self.config = config
+        self.state_of, self.make_env, self.noise_for = state_of, make_env, noise_for
+        self.lookahead_policy = policy if lookahead_policy is None else lookahead_policy
+        self.task_index = task_index
+        self._lookahead_envs: list[Any] = []
+        self._obs: Any = None
+
+    def _check_latency(self, d: int, horizon: int | None) -> None:
+        if d:
+            raise ValueError(f"the hindsight oracle does not simulate inference delay, got latency={d}")
+
+    def _query(self, obs: Any, env_ids: np.ndarray) -> None:
+        self._obs = obs
+        try:
+            super()._query(obs, env_ids)
+        finally:
+            self._obs = None
+
+    def _plan(self, output: ChunkOutput, variance: Any, env_ids: np.ndarray) -> Plan:
+        actions = np.asarray(to_numpy(output.actions))
+        b, horizon = actions.shape[:2]
+        too_long = [n for n in (*self.config.candidates, self.config.continuation) if n > horizon]
+        if too_long:
+            raise ValueError(f"candidates and continuation must be <= the chunk size H={horizon}, got {too_long}")
+        observation, previous = _rows_of(self._obs, "observation", b), _rows_of(self._obs, "prev_observation", b)
+        n_exec = np.zeros(b, dtype=np.int64)
+        success_steps, rewards = [], []
+        for j, env in enumerate(env_ids):
+            prev = observation[j] if previous is None else previous[j]
+            steps, reward, nfe, queries = self._lookahead(int(env), actions[j], observation[j], prev)
+            n_exec[j] = self.config.candidates[best_candidate(self.config.candidates, steps, reward)]
+            success_steps.append(steps)
+            rewards.append(reward)
+            self.nfe[env] += nfe
+            self.queries[env] += queries
+            self.samples[env] += queries
+        return Plan(n_exec=n_exec, signals={"lookahead_success_step": success_steps, "lookahead_reward": rewards})
+
+    def _lookahead(self, env: int, chunk: np.ndarray, obs: np.ndarray, prev: np.ndarray
+                   ) -> tuple[list[int | None], list[float], int, int]:
+        """Roll every candidate out from env's current state; (success steps, final rewards, NFE, queries)."""
+        candidates, cont = self.config.candidates, self.config.continuation
+        while len(self._lookahead_envs) < len(candidates):
+            self._lookahead_envs.append(self.make_env())
+        snapshot = self.state_of(env)
+        sims = self._lookahead_envs[:len(candidates)]
+        for sim in sims:
+            sim.set_state(snapshot)
+        seed, start = int(sims[0].episode_seed), int(sims[0].elapsed_steps)
+        queues = [list(chunk[:n]) for n in candidates]
+        current = [np.asarray(obs, dtype=np.float64)] * len(candidates)
+        before = [np.asarray(prev, dtype=np.float64)] * len(candidates)
+        done = [False] * len(candidates)
+        success_step: list[int | None] = [None] * len(candidates)
+        reward = [0.0] * len(candidates)
+        nfe = queries = 0
+        for i in range(self.config.horizon):
+            live = [c for c in range(len(candidates)) if not done[c]]
+            if not live:
+                break
+            need = [c for c in live if not queues[c]]
+            if need:
+                out = self.lookahead_policy.predict_chunk(self._batch(need, current, before, seed, start + i))
+                planned = np.asarray(to_numpy(out.actions))
+                run = cont - i % cont  # up to the decision's replanning grid t + j * continuation
+                for r, c in enumerate(need):
+                    queues[c] = list(planned[r, :run])
+                nfe += int(out.nfe) * len(need)
+                queries += len(need)
+            for c in live:
+                o, rew, terminated, truncated, info = sims[c].step(queues[c].pop(0))
+                before[c], current[c], reward[c] = current[c], np.asarray(o, dtype=np.float64), float(rew)
+                if info.get("success") and success_step[c] is None:
+                    success_step[c] = i
+                done[c] = bool(terminated or truncated)
+        return success_step, reward, nfe, queries
+
+    def _batch(self, rows: list[int], current: list[np.ndarray], before: list[np.ndarray], seed: int,
+               step: int) -> dict[str, np.ndarray]:
+        noise = np.asarray(self.noise_for(seed, step), dtype=np.float32)
+        batch = {
+            "observation": np.stack([current[c] for c in rows]).astype(np.float32),
+            "prev_observation": np.stack([before[c] for c in rows]).astype(np.float32),
+            "noise": np.broadcast_to(noise, (len(rows), *noise.shape)).copy(),
+        }
+        if self.task_index is not None:
+            batch["task_index"] = np.full(len(rows), self.task_index, dtype=np.int64)
+        return batch
+
+    def close(self) -> None:
+        """Close the look-ahead envs."""
+        for sim in self._lookahead_envs:
+            sim.close()
+        self._lookahead_envs = []
+
+    def __repr__(self) -> str:
+        return f"HindsightOracle({self.config}, num_envs={self.num_envs})"
+
+
+def _rows_of(obs: Any, key: str, b: int) -> np.ndarray | None:
+    """obs[key] as (b, O) float64 (obs a dict, or an array for "observation"); None when absent."""
+    if isinstance(obs, dict):
+        value = obs.get(key)
+    else:
+        value = obs if key == "observation" else None
+    if value is None:
+        return None
+    value = np.asarray(to_numpy(value), dtype=np.float64)
+    if value.shape[0] != b:
+        raise ValueError(f"obs[{key!r}] must have {b} rows, got shape {value.shape}")
+    return value

@@ -21,6 +21,7 @@ import numpy as np
 
 from .._validate import is_int, require_float, require_int
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord
+from .context import NULL_MODEL, BuildContext, Needs
 from .naming import format_number
 
 __all__ = ["RandomLength", "RandomConfig", "RandomFamily", "matched_range"]
@@ -105,8 +106,12 @@ class RandomConfig:
 
 
 class RandomFamily:
+    """``random-A-B`` / ``random-meanX``, the null model."""
+
     kind = "random"
+    role = NULL_MODEL
     syntax = "'random-A-B' (uniform N_exec in A..B, e.g. random-2-16) or 'random-meanX' (e.g. random-mean8)"
+    examples = ("random-2-16", "random-mean8", "random-mean2.5")
     _range = re.compile(r"^random-(\d+)-(\d+)$")
     _mean = re.compile(r"^random-mean(\d+(?:\.5)?)$")
 
@@ -133,5 +138,9 @@ class RandomFamily:
         elif config.n_max > chunk_size:
             raise ValueError(f"method {self.name(config)!r} has n_max={config.n_max} > the policy's chunk size H={chunk_size}")
 
-    def build(self, config: RandomConfig, policy: ChunkPolicy, *, num_envs: int, record: bool) -> ChunkExecutor:
-        return RandomLength(policy, config.n_min, config.n_max, mean=config.mean, num_envs=num_envs, record=record)
+    def needs(self, config: RandomConfig) -> Needs:
+        return Needs()
+
+    def build(self, config: RandomConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        return RandomLength(policy, config.n_min, config.n_max, mean=config.mean, num_envs=context.num_envs,
+                            record=context.record)

@@ -23,6 +23,7 @@ import numpy as np
 from .._array import to_numpy
 from .._validate import is_int, require_float, require_int
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord, Plan
+from .context import DEPLOYABLE, BuildContext, Needs
 from .naming import NUMBER, format_number
 
 __all__ = ["SpeedCut", "SpeedConfig", "SpeedFamily", "planned_speed", "first_slow_index"]
@@ -102,8 +103,12 @@ class SpeedConfig:
 
 
 class SpeedFamily:
+    """``speed-thr<T>`` / ``speed-min``."""
+
     kind = "speed"
+    role = DEPLOYABLE
     syntax = "'speed-thrT' or 'speed-min' (e.g. speed-thr0.05), optionally with -pos -dims<P> -nmin<n>"
+    examples = ("speed-min", "speed-thr0.05", "speed-thr0.1-pos-dims7-nmin2")
     _head = re.compile(rf"^speed-(?:thr({NUMBER})|min)$")
 
     def parse(self, name: str) -> SpeedConfig | None:
@@ -140,6 +145,9 @@ class SpeedFamily:
         if config.n_min > chunk_size:
             raise ValueError(f"method {self.name(config)!r} has n_min={config.n_min} > the policy's chunk size H={chunk_size}")
 
-    def build(self, config: SpeedConfig, policy: ChunkPolicy, *, num_envs: int, record: bool) -> ChunkExecutor:
+    def needs(self, config: SpeedConfig) -> Needs:
+        return Needs()
+
+    def build(self, config: SpeedConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
         return SpeedCut(policy, config.threshold, absolute=config.absolute, position_dims=config.position_dims,
-                        n_min=config.n_min, num_envs=num_envs, record=record)
+                        n_min=config.n_min, num_envs=context.num_envs, record=context.record)
