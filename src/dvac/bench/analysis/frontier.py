@@ -8,8 +8,8 @@ it. Below the cheapest horizon the frontier is *extrapolated* (flagged) at the c
 the costliest envelope point it stays at the best success (exactly "the best at or below ``c``").
 
 A method's **frontier gap** is its success minus the frontier at its own mean cost. The **null gap** is
-its success minus the *null curve* at its own mean executed length N_exec: the random-length methods
-(``strategy.kind == "random"``) sorted by their measured mean N_exec and joined linearly in
+its success minus the *null curve* at its own mean executed length N_exec: the null-model methods (role
+:data:`dvac.execution.NULL_MODEL` in the strategy registry: random lengths) sorted by their measured mean N_exec and joined linearly in
 ``log N_exec`` (no envelope), clamped (and flagged) outside their range; it needs >= 2 random methods.
 
 Uncertainty: a paired bootstrap over layout seeds. Each resample draws the case's seeds with
@@ -32,11 +32,12 @@ from typing import Any
 import numpy as np
 
 from dvac._validate import require_int
+from dvac.execution import FIXED, NULL_MODEL, kind_role
 
 __all__ = [
     "AXES", "AXIS_LABELS", "HEADLINE_AXIS", "DEFAULT_RESAMPLES", "DEFAULT_BOOTSTRAP_SEED", "DEFAULT_BASELINE",
     "BELOW", "WITHIN", "ABOVE", "POSITION_NAMES", "envelope_indices", "frontier_at", "null_curve_at",
-    "CaseData", "case_data", "bootstrap_stream", "resample_weights", "case_means", "case_frontier", "pool_cases", "is_oracle",
+    "CaseData", "case_data", "bootstrap_stream", "resample_weights", "case_means", "case_frontier", "pool_cases",
 ]
 
 AXES = ("calls", "nfe", "calls_per_100_steps")
@@ -49,15 +50,9 @@ DEFAULT_RESAMPLES = 2000
 DEFAULT_BOOTSTRAP_SEED = 0
 DEFAULT_BASELINE = "fixed-4"
 """The named default fixed baseline of the paper-style table (openpi's LIBERO replan_steps is 5 of 10)."""
-FIXED_KIND, RANDOM_KIND = "fixed", "random"
 BELOW, WITHIN, ABOVE = -1, 0, 1
 """Where a query cost lies relative to a curve's points (below the first, inside, above the last)."""
 POSITION_NAMES = {BELOW: "below", WITHIN: "within", ABOVE: "above"}
-
-
-def is_oracle(kind: str) -> bool:
-    """Oracle strategies (headroom measurements, not deployable) have kinds starting with ``"oracle"``."""
-    return str(kind).startswith("oracle")
 
 
 def _log(x: np.ndarray) -> np.ndarray:
@@ -300,11 +295,11 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         key ``<axis>`` and ``"null"``, for :func:`pool_cases` (not JSON; drop before writing).
     """
     weights = resample_weights(data.seeds.size, resamples, bootstrap_stream(seed, data.task, data.condition))
-    kinds = np.array(data.kinds)
-    fixed = np.flatnonzero(kinds == FIXED_KIND)
-    random_ = np.flatnonzero(kinds == RANDOM_KIND)
+    roles = np.array([kind_role(k) for k in data.kinds])  # the registry's role of each method's strategy
+    fixed = np.flatnonzero(roles == FIXED)
+    random_ = np.flatnonzero(roles == NULL_MODEL)
     base = data.methods.index(baseline) if baseline in data.methods else None
-    if base is not None and data.kinds[base] != FIXED_KIND:
+    if base is not None and roles[base] != FIXED:
         base = None  # the paper-style table compares with a fixed horizon only
     n_rows, n_methods = weights.shape[0], len(data.methods)
     out = {k: np.full((n_rows, n_methods), np.nan) for k in ("success", "n_exec", *AXES)}
@@ -341,7 +336,7 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         row.update({axis: float(out[axis][0, i]) for axis in AXES})
         row["frontier"] = {axis: None if not fixed.size else _gap_entry(at[axis], gap[axis], pos[axis], i,
                                                                           "success_at_cost") for axis in AXES}
-        row["null"] = None if random_.size < 2 or data.kinds[i] == RANDOM_KIND else _gap_entry(
+        row["null"] = None if random_.size < 2 or roles[i] == NULL_MODEL else _gap_entry(
             at["null"], gap["null"], pos["null"], i, "success_at_n_exec")
         row["vs_baseline"] = None if base is None else {
             "baseline": baseline, "d_success": float(gap["d_success"][0, i]),

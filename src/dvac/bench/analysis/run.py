@@ -12,6 +12,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from dvac.execution import FIXED, kind_role
 from dvac.records import EPISODE_FIELDS, read_jsonl
 
 __all__ = [
@@ -107,6 +108,11 @@ class Episode:
     def kind(self) -> str:
         """The strategy's kind, e.g. ``"fixed"`` or ``"dvac"``."""
         return str(self.strategy.get("kind"))
+
+    @property
+    def role(self) -> str:
+        """The strategy's role in the registry (:func:`dvac.execution.kind_role`), e.g. ``"fixed"``, ``"oracle"``."""
+        return kind_role(self.kind)
 
     @property
     def call_phase(self) -> np.ndarray:
@@ -352,7 +358,7 @@ def select_episodes(run: Run, methods: Sequence[str] | None = None) -> list[Epis
     With ``methods=None`` and no fixed-horizon method in the run, every episode is used.
     """
     if methods is None:
-        chosen = [ep for ep in run.all_episodes if ep.kind == "fixed"]
+        chosen = [ep for ep in run.all_episodes if ep.role == FIXED]
         return chosen or run.all_episodes
     present = {key.method for key in run.units}
     unknown = [m for m in methods if m not in present]

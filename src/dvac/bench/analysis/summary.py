@@ -26,6 +26,7 @@ from dvac.bench.analysis.frontier import (
 from dvac.bench.analysis.reaction import reaction_summary
 from dvac.bench.analysis.run import SUMMARY_FILE, Run, UnitKey, unique
 from dvac.bench.stats import holm_adjust, paired_breakdown, wilson_interval
+from dvac.execution import FIXED
 from dvac.records import atomic_write_json
 
 __all__ = ["DEFAULT_LATENCY_S", "FRONTIER_METHOD", "task_time_s", "summarize", "write_summary", "latency_table",
@@ -123,7 +124,7 @@ def _paired_rows(run: Run) -> list[dict[str, Any]]:
     for task, condition in cells:
         keys = [k for k in run.units if (k.task, k.condition) == (task, condition)]
         dvac_keys = [k for k in keys if run.episodes[k][0].kind == "dvac"]
-        fixed_keys = [k for k in keys if run.episodes[k][0].kind == "fixed"]
+        fixed_keys = [k for k in keys if run.episodes[k][0].role == FIXED]
         for dk in dvac_keys:
             dvac_by_seed = {ep.seed: ep.success for ep in run.episodes[dk]}
             for fk in fixed_keys:

@@ -17,14 +17,15 @@ from typing import Any
 
 import numpy as np
 
-from dvac.bench.analysis.frontier import AXIS_LABELS, is_oracle
+from dvac.bench.analysis.frontier import AXIS_LABELS
 from dvac.bench.analysis.run import Run, unique
 from dvac.bench.report.canvas import new_figure, no_data, plain_log_ticks, safe_name, save
+from dvac.execution import FIXED, ORACLE, kind_role
 
 __all__ = ["KIND_COLORS", "kind_color", "place_labels", "frontier_figure", "write_frontier_figures"]
 
 KIND_COLORS = {"fixed": "#4c72b0", "dvac": "#dd8452", "random": "#55a868", "oracle": "#c44e52", "other": "#8172b3"}
-"""Point colour by strategy kind (any kind starting with "oracle" is an oracle; unknown kinds are "other")."""
+"""Point colour by strategy kind (every kind of the oracle role shares one; unknown kinds are "other")."""
 _ROW_FIELD = {"calls": "replans_mean", "nfe": "nfe_mean", "calls_per_100_steps": "calls_per_100_steps",
               "n_exec": "exec_len_mean"}
 _PANELS = (("calls", 0, 0), ("nfe", 0, 1), ("calls_per_100_steps", 1, 0), ("n_exec", 1, 1))
@@ -32,7 +33,7 @@ _PANELS = (("calls", 0, 0), ("nfe", 0, 1), ("calls_per_100_steps", 1, 0), ("n_ex
 
 def kind_color(kind: str) -> str:
     """The point colour of a strategy kind (see :data:`KIND_COLORS`)."""
-    if is_oracle(kind):
+    if kind_role(kind) == ORACLE:
         return KIND_COLORS["oracle"]
     return KIND_COLORS.get(kind, KIND_COLORS["other"])
 
@@ -144,11 +145,11 @@ def frontier_figure(run: Run, summary: Mapping[str, Any], case: Mapping[str, Any
             kind = r.get("kind") or run.method_kind(r["method"])
             color = kind_color(kind)
             lo, hi = r["success_ci95"]
-            on_env = kind != "fixed" or axis == "n_exec" or r["method"] in set(case["curves"][axis]["envelope"])
+            on_env = kind_role(kind) != FIXED or axis == "n_exec" or r["method"] in set(case["curves"][axis]["envelope"])
             groups.setdefault((color, on_env), []).append((float(x), r["success_rate"], r["success_rate"] - lo,
                                                            hi - r["success_rate"]))
             points.append((float(x), r["success_rate"]))
-            if kind == "fixed":
+            if kind_role(kind) == FIXED:
                 n = run.strategy(r["method"]).get("n")
                 texts.append(f"N={n}" if n is not None else r["method"])
             else:

@@ -8,9 +8,9 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from dvac.bench.analysis.frontier import is_oracle
 from dvac.bench.analysis.run import Run, unique
 from dvac.bench.report.render import fmt_p
+from dvac.execution import DEPLOYABLE, FIXED, NULL_MODEL, ORACLE, kind_role
 
 __all__ = ["SIGNIFICANCE_LEVEL", "PAPER_DEFAULT_ALPHA", "method_label", "primary_dvac", "best_fixed", "headlines",
            "fmt_gap", "ci_side", "frontier_headlines", "holm_headline"]
@@ -157,19 +157,19 @@ def frontier_headlines(summary: Mapping[str, Any]) -> list[str]:
         head = (f"{task} / {condition}, cost frontier (success minus the fixed-horizon frontier at the method's own "
                 f"{frontier['headline_axis']}; paired bootstrap 95 % CI over {cases[(task, condition)]['n_seeds']} "
                 f"layout seeds, {frontier['resamples']} resamples): ")
-        if not any(r["kind"] == "fixed" for r in rows):
+        if not any(kind_role(r["kind"]) == FIXED for r in rows):
             out.append(head + "no fixed-horizon method finished here, so there is no frontier.")
             continue
-        deployable = [r for r in rows if r["kind"] != "fixed" and not is_oracle(r["kind"])]
-        oracles = [r for r in rows if is_oracle(r["kind"])]
-        text = head + _verdict(deployable, "frontier_gap", "the frontier") + "."
-        cheap = [r["method"] for r in deployable + oracles if r.get("frontier_extrapolated")]
+        rules = [r for r in rows if kind_role(r["kind"]) in (DEPLOYABLE, NULL_MODEL)]  # judged by the frontier
+        oracles = [r for r in rows if kind_role(r["kind"]) == ORACLE]
+        text = head + _verdict(rules, "frontier_gap", "the frontier") + "."
+        cheap = [r["method"] for r in rules + oracles if r.get("frontier_extrapolated")]
         if cheap:
             text += (f" Cheaper than every fixed horizon (frontier extrapolated at the cheapest's success): "
                      f"{', '.join(cheap)}.")
         if cases[(task, condition)]["null_model"]:
             text += " Null model (the random-length curve at the method's own mean N_exec): " + _verdict(
-                [r for r in deployable if r["kind"] != "random"], "null_gap", "the null model") + "."
+                [r for r in rules if kind_role(r["kind"]) == DEPLOYABLE], "null_gap", "the null model") + "."
         else:
             text += " Null model: fewer than 2 random-length methods ran here, so there is no null gap."
         if not oracles:
@@ -181,11 +181,11 @@ def frontier_headlines(summary: Mapping[str, Any]) -> list[str]:
                 ": no headroom found (no oracle's CI lies above zero): knowing when to replan did not beat the "
                 "fixed frontier here."))
         out.append(text)
-    pooled = [p for p in frontier["pooled"] if p["kind"] != "fixed" and p["frontier"]["calls"] is not None]
+    pooled = [p for p in frontier["pooled"] if kind_role(p["kind"]) != FIXED and p["frontier"]["calls"] is not None]
     n_cases = len(frontier["cases"])
     if n_cases > 1 and pooled:
         flat = [{"method": p["method"], "g": p["frontier"]["calls"]["gap"], "g_ci95": p["frontier"]["calls"]["ci95"]}
-                for p in pooled if not is_oracle(p["kind"])]
+                for p in pooled if kind_role(p["kind"]) != ORACLE]
         out.append(f"Pooled over the {n_cases} cases (each case weighted equally, seeds resampled within each "
                    f"case): " + _verdict(flat, "g", "the frontier") + ".")
     return out
