@@ -7,10 +7,51 @@ import pytest
 
 from dvac.bench.evaluate import WorkUnit, _noise_for, _rollout_noise, episodes_path, run_unit
 from dvac.bench.presets import DENSE_FIXED, PEER_METHODS, SAMPLING_PEER_METHODS, get_preset
-from dvac.execution import families, parse_method
+from dvac.execution import FAMILIES, ORACLE, parse_method
 from dvac.records import read_jsonl
 
 NUM_STEPS = 6
+
+# What each peer's recorded strategy must say, written from the method names' documented syntax with H = 16
+# (random-meanX: the widest integer range centred on X inside [1, 16]; disagree: n_first = H // 2 = 8).
+_DVAC_VARIANT = {"kind": "dvac-variant", "threshold": "alpha", "value": 2.0, "hysteresis": 1, "smooth": 1,
+                 "gripper": False, "nogrip": False, "tail": 5, "window": 5, "n_min": 1, "n_max": 16}
+EXPECTED_STRATEGY = {
+    "te-m0.01": {"kind": "te", "m": 0.01, "query_every": 1},
+    "te-m0": {"kind": "te", "m": 0.0, "query_every": 1},
+    "random-mean2": {"kind": "random", "n_min": 1, "n_max": 3, "mean": 2.0, "matched": True},
+    "random-mean4": {"kind": "random", "n_min": 1, "n_max": 7, "mean": 4.0, "matched": True},
+    "random-mean6": {"kind": "random", "n_min": 1, "n_max": 11, "mean": 6.0, "matched": True},
+    "random-mean8": {"kind": "random", "n_min": 1, "n_max": 15, "mean": 8.0, "matched": True},
+    "random-mean10": {"kind": "random", "n_min": 4, "n_max": 16, "mean": 10.0, "matched": True},
+    "random-mean12": {"kind": "random", "n_min": 8, "n_max": 16, "mean": 12.0, "matched": True},
+    "random-6-16": {"kind": "random", "n_min": 6, "n_max": 16, "mean": 11.0, "matched": False},
+    "speed-min": {"kind": "speed", "threshold": None, "local_min": True, "absolute": False, "position_dims": 3, "n_min": 1},
+    "speed-thr0.1": {"kind": "speed", "threshold": 0.1, "local_min": False, "absolute": False, "position_dims": 3, "n_min": 1},
+    "speed-thr0.3": {"kind": "speed", "threshold": 0.3, "local_min": False, "absolute": False, "position_dims": 3, "n_min": 1},
+    "disagree-eps0.1": {"kind": "disagree", "eps": 0.1, "period": None, "n_first": 8},
+    "disagree-eps0.3": {"kind": "disagree", "eps": 0.3, "period": None, "n_first": 8},
+    "disagree-s4-eps0.1": {"kind": "disagree", "eps": 0.1, "period": 4, "n_first": 8},
+    "disagree-s4-eps0.3": {"kind": "disagree", "eps": 0.3, "period": 4, "n_first": 8},
+    "dvac-alpha2-hyst2": {**_DVAC_VARIANT, "hysteresis": 2},
+    "dvac-alpha2-smooth3": {**_DVAC_VARIANT, "smooth": 3},
+    "dvac-q0.9": {**_DVAC_VARIANT, "threshold": "quantile", "value": 0.9},
+    "dvac-z2": {**_DVAC_VARIANT, "threshold": "zscore"},
+    "dvac-alpha2-grip": {**_DVAC_VARIANT, "gripper": True},
+    "dvac-alpha2-nogrip": {**_DVAC_VARIANT, "nogrip": True},
+    "spread-S4-tau0.01": {"kind": "spread", "samples": 4, "mode": "tau", "tau": 0.01, "alpha": None, "window": None,
+                          "n_min": 1, "n_max": 16, "executed_sample": 0},
+    "spread-S4-alpha2": {"kind": "spread", "samples": 4, "mode": "alpha", "tau": None, "alpha": 2.0, "window": 5,
+                         "n_min": 1, "n_max": 16, "executed_sample": 0},
+    "spread-S4-elbow": {"kind": "spread", "samples": 4, "mode": "elbow", "tau": None, "alpha": None, "window": None,
+                        "n_min": 1, "n_max": 16, "executed_sample": 0},
+    "bid-N4-n4": {"kind": "bid", "samples": 4, "n": 4, "forward": False, "decay": 0.99, "weak_policy": None},
+    "bid-N4-n4-fwd": {"kind": "bid", "samples": 4, "n": 4, "forward": True, "decay": 0.99},
+    "oracle-shadow-eps0.05": {"kind": "oracle-shadow", "eps": 0.05, "deployable": False},
+    "oracle-hindsight-k10": {"kind": "oracle-hindsight", "candidates": [1, 2, 4, 8, 16], "horizon": 32,
+                             "continuation": 4, "max_seeds": 10, "deployable": False},
+}
+SAMPLES_PER_QUERY = {"spread-S4-tau0.01": 4, "spread-S4-alpha2": 4, "spread-S4-elbow": 4, "bid-N4-n4": 4, "bid-N4-n4-fwd": 8}
 
 
 @pytest.fixture(scope="module")
@@ -56,12 +97,21 @@ def _check_costs(rec, method):
     Episode.from_record(rec, where=method)  # the analysis reads it
 
 
+def test_the_expected_strategies_cover_the_peer_presets():
+    assert set(EXPECTED_STRATEGY) == {*PEER_METHODS, *SAMPLING_PEER_METHODS}
+
+
 @pytest.mark.parametrize("method", [*PEER_METHODS, *SAMPLING_PEER_METHODS])
 def test_every_peer_runs_and_accounts_its_cost(tmp_path, checkpoint16, method):
     result = run_unit(_unit(tmp_path, checkpoint16, method, [1_000_000, 1_000_001]))
     assert result.episodes_done == 2
-    for rec in read_jsonl(episodes_path(tmp_path, "reach-v3", "clean", parse_method(method).name)):
-        assert rec["strategy"] == parse_method(method).strategy(16) and rec["latency_steps"] == 0
+    expected = EXPECTED_STRATEGY[method]
+    for rec in read_jsonl(episodes_path(tmp_path, "reach-v3", "clean", method)):
+        assert rec["method"] == method and rec["latency_steps"] == 0
+        assert {k: rec["strategy"].get(k) for k in expected} == expected
+        if method in SAMPLES_PER_QUERY:
+            assert rec["strategy"]["cost"]["samples_per_query"] == SAMPLES_PER_QUERY[method]
+            assert rec["samples"] == SAMPLES_PER_QUERY[method] * rec["queries"]
         _check_costs(rec, method)
 
 
@@ -108,8 +158,8 @@ def test_rollout_noise_for_querying_rows_only():
 def test_peers_preset_covers_every_family():
     peers = get_preset("peers")
     kinds = {parse_method(m).kind for m in peers.methods}
-    simulator_only = {"oracle-hindsight"}  # runs in the rollout loop with snapshots, not as an executor
-    assert {f.kind for f in families() if not f.kind.startswith("test-")} - simulator_only <= kinds
+    assert {f.kind for f in FAMILIES} <= kinds
+    assert {parse_method(m).role for m in peers.methods if m.startswith("oracle-")} == {ORACLE}
     assert [m for m in peers.methods if m.startswith("fixed-")] == [f"fixed-{n}" for n in DENSE_FIXED]
     assert peers.cases == get_preset("quick").cases and get_preset("quick").methods != peers.methods
     # quick is chosen from the peers run: every quick method was measured there on the same cases and recipe
