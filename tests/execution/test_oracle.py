@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dvac.execution import Needs, Simulator, parse_method
-from dvac.execution.oracle import HindsightConfig, HindsightOracle, ShadowOracle
+from dvac.execution import BuildContext, Needs, Simulator, parse_method
+from dvac.execution.oracle import HindsightConfig, HindsightFamily, HindsightOracle, ShadowOracle
 from execution.scripted import ScriptedPlan, step_obs
 
 
@@ -108,3 +108,5 @@ def test_hindsight_family_declares_the_simulator_and_builds_with_it():
     assert ex.state_of(1) == ("state", 1) and made == []  # look-ahead envs are made at the first decision
     with pytest.raises(ValueError, match="does not simulate inference delay, got latency=2"):
         parse_method("oracle-hindsight-h16").build_executor(policy, 2, simulator=sim, latency=2)
+    with pytest.raises(ValueError, match=r"'oracle-hindsight' needs BuildContext.simulator"):  # past the registry too
+        HindsightFamily().build(HindsightConfig(), policy, BuildContext(num_envs=1))

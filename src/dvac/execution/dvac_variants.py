@@ -114,7 +114,8 @@ class DVACVariantConfig:
         if self.threshold == "zscore" and self.window < 2:
             raise ValueError(f"the z-score threshold needs window >= 2, got window={self.window}")
         if self.threshold in ("alpha", "tau") and self.hysteresis == 1 and self.smooth == 1 and not (self.gripper or self.nogrip):
-            raise ValueError("this is the paper's rule: use dvac.DVACConfig (method dvac-alphaA / dvac-tauT)")
+            raise ValueError(f"threshold={self.threshold!r} with hysteresis=1, smooth=1 and neither gripper nor nogrip "
+                             "is the paper's rule: use dvac.DVACConfig (method dvac-alphaA / dvac-tauT)")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -226,6 +226,9 @@ class HindsightFamily:
 
     def build(self, config: HindsightConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
         sim = context.simulator
+        if sim is None:
+            raise ValueError(f"method {self.name(config)!r} needs BuildContext.simulator (snapshots and look-ahead "
+                             "rollouts; the benchmark's run_unit supplies it), got none")
         return HindsightOracle(policy, config, state_of=sim.state_of, make_env=sim.make_env, noise_for=sim.noise_for,
                                lookahead_policy=sim.lookahead_policy, task_index=sim.task_index,
                                num_envs=context.num_envs, record=context.record)

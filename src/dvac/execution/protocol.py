@@ -41,7 +41,8 @@ class ChunkPolicy(Protocol):
     """A policy that predicts action chunks for a batch of observations.
 
     Executors with ``num_samples == S > 1`` call ``predict_chunk(obs, num_samples=S)`` and need
-    ``ChunkOutput.samples``; with S = 1 they call ``predict_chunk(obs)`` exactly as before.
+    ``ChunkOutput.samples``; with S = 1 they call ``predict_chunk(obs)`` without the keyword, so a single-sample
+    policy need not accept it.
     """
 
     chunk_size: int

@@ -122,6 +122,14 @@ _REQUIRED = ("parse", "name", "strategy", "check", "needs", "build")
 _families: dict[str, StrategyFamily] = {}
 
 
+def _owns(family: StrategyFamily, name: str) -> bool:
+    """Whether ``family`` claims ``name`` (a config, or a ValueError about the name's values)."""
+    try:
+        return family.parse(name) is not None
+    except ValueError:
+        return True
+
+
 def _claims(name: str) -> list[tuple[StrategyFamily, Any]]:
     """(family, config or the ValueError it raised) for every registered family that claims ``name``."""
     found: list[tuple[StrategyFamily, Any]] = []
@@ -166,10 +174,10 @@ def _check_family(family: Any) -> None:
         family.needs(config)  # must answer for every config it parses
     for other in _families.values():
         for name in other.examples:
-            if family.parse(name) is not None:
+            if _owns(family, name):
                 raise ValueError(f"strategy family {kind!r} claims {name!r}, a name of family {other.kind!r}")
         for name in examples:
-            if other.parse(name) is not None:
+            if _owns(other, name):
                 raise ValueError(f"strategy family {other.kind!r} already claims {name!r}, an example of family {kind!r}")
 
 
