@@ -388,11 +388,12 @@ def _seeds_for(method: MethodSpec, unit: WorkUnit) -> WorkUnit:
 
 
 def _weak_dir(checkpoint: str) -> Path:
-    """``<checkpoint>/weak``, the weak policy of BID's forward contrast (TrainConfig.weak_checkpoint_at)."""
+    """``<checkpoint>/weak``, the weak policy a method may declare (BID's forward contrast; TrainConfig.weak_checkpoint_at)."""
     weak_dir = Path(checkpoint) / "weak"  # dvac.bench.train.WEAK_CHECKPOINT_DIR (not imported: no torch here)
     if not (weak_dir / "config.json").is_file():
-        raise ValueError(f"methods that need a weak policy (the forward-contrast BID) need a weak checkpoint at {weak_dir}: train with "
-                         "TrainConfig.weak_checkpoint_at (e.g. the preset's train={'weak_checkpoint_at': 0.2})")
+        raise ValueError(f"methods that need a weak policy (the forward-contrast BID) need a weak checkpoint at "
+                         f"{weak_dir}: train with TrainConfig.weak_checkpoint_at (e.g. the preset's "
+                         "train={'weak_checkpoint_at': 0.2})")
     return weak_dir
 
 
