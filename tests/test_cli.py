@@ -151,7 +151,7 @@ def test_help_documents_flags(capsys):
 
 
 # ---------------------------------------------------------------------------------------------------------
-# Issue 9's CLI messages: real flag names, arguments checked before any work, one-line errors, honest help.
+# CLI messages: real flag names, arguments checked before any work, one-line errors, honest help.
 # ---------------------------------------------------------------------------------------------------------
 
 
@@ -305,3 +305,14 @@ def test_bench_reduced_budgets_are_recorded(tmp_path):
     assert config["train"]["batch_size"] == 32  # the preset's other training overrides are kept
     meta = json.loads(next((run_dir / "data").rglob("meta.json")).read_text())
     assert meta["request"]["num_episodes"] == 2 and meta["counts"]["episodes_kept"] == 2
+
+
+@pytest.mark.parametrize("command", ["bench", "eval"])
+def test_methods_help_names_every_registered_family(helptext, command):
+    from dvac.execution import FAMILIES
+
+    import re
+
+    text = helptext([command])
+    for family in FAMILIES:
+        assert re.sub(r"\s+", " ", family.syntax) in text, family.kind

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from ._validate import require_int
+from .execution import method_syntaxes
 
 try:
     import tyro
@@ -128,8 +129,8 @@ class Eval:
     """Where episodes/<task>__<condition>__<method>.jsonl and the summary go."""
     condition: _arg(str, metavar=_condition_metavar()) = "clean"
     """Test condition."""
-    methods: _arg(tuple[str, ...] | None, metavar="METHOD [METHOD ...]", hint="(default: the quick preset's)") = None
-    """Strategies by name (see dvac.execution.registry: fixed-N, dvac-alphaA, dvac-tauT, ...)."""
+    methods: _arg(tuple[str, ...] | None, metavar="METHOD [METHOD ...]", hint="(default: the quick preset's)",
+                  help="Strategies by name: " + method_syntaxes() + ".") = None
     episodes: int = 50
     """Episodes per method (layout seeds 1,000,000 ...)."""
     max_episode_steps: int = 300
@@ -178,8 +179,8 @@ class Bench:
     """Benchmark these MetaWorld tasks with the preset's recipe (cases: every task x condition)."""
     conditions: _arg(tuple[str, ...] | None, metavar="CONDITION [CONDITION ...]", hint="(default: the preset's)") = None
     """Test conditions (cases: every task x condition)."""
-    methods: _arg(tuple[str, ...] | None, metavar="METHOD [METHOD ...]", hint="(default: the preset's)") = None
-    """Strategies by name (fixed-N, dvac-alphaA, te-mM, random-meanX, speed-min, disagree-epsE, ...)."""
+    methods: _arg(tuple[str, ...] | None, metavar="METHOD [METHOD ...]", hint="(default: the preset's)",
+                  help="Strategies by name: " + method_syntaxes() + ".") = None
     latency_steps: _arg(int | None, metavar="INT", hint="(default: the preset's, 0)") = None
     """Simulated inference delay d in control steps, for every method."""
     redo: bool = False
