@@ -123,6 +123,7 @@ def test_recording_again_appends_and_survives_a_torn_line(tmp_path):
     with open(first.path, "a") as f:
         f.write('{"task": "t", "cut off by a crash')  # an interrupted write
     assert len(load_run(tmp_path).all_episodes) == 3  # readers skip the torn line
+    first.close()  # one recorder on a directory at a time
     second = TraceRecorder(tmp_path, task="t")
     executor = second.attach(dvac.DVACExecutor(ScriptedPolicy(), dvac.DVAC(tail=3), num_envs=3))
     run_episodes(executor, second, [12, 5, 8])
@@ -196,3 +197,149 @@ def test_discard_rest_drops_the_surplus_open_episodes(tmp_path):
     written = recorder.end_episodes(success=[True, False, True], discard_rest=True)
     assert [r["env_id"] for r in written] == [0, 1, 0] and recorder.open_episodes() == []
     assert [ep.seed for ep in load_run(tmp_path).all_episodes] == [0, 1, 2]
+
+
+# ---------------------------------------------------------------------------------- what is refused
+def _files(root):
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def _record_fixed(recorder, n=2, policy=None, steps=6, envs=1):
+    """Record ``envs`` episodes of ``steps`` steps under fixed-``n``."""
+    executor = recorder.attach(dvac.FixedHorizon(policy or ScriptedPolicy(), n, num_envs=envs))
+    for t in range(steps):
+        executor.act(obs_at(t, tuple(range(envs))))
+    return recorder.end_episodes(success=[True] * envs)
+
+
+@pytest.mark.parametrize("kind", ["eval", "bench", "old-bench", "no-run-json"])
+def test_a_directory_of_another_kind_is_refused_and_left_unchanged(tmp_path, kind):
+    """An eval or bench run (or an old run.json without ``kind``, told apart by its preset) is not a trace."""
+    from dvac.records import append_jsonl
+    from dvac.rundir import PlannedUnit, UnitKey, episodes_path, write_plan
+
+    key = UnitKey("task", "recorded", "recorded")  # the recorder's default unit: it would append there
+    if kind in ("eval", "bench"):
+        write_plan(tmp_path, kind=kind, preset=kind, config={"episodes": 1}, versions={"dvac": "x"},
+                   units=[PlannedUnit(key, (0,))])
+    elif kind == "old-bench":
+        (tmp_path / "run.json").write_text(json.dumps({"format_version": FORMAT_VERSION, "preset": "quick",
+                                                       "config": {}, "versions": {}, "expected_units": []}))
+    append_jsonl(episodes_path(tmp_path, key), [{"seed": 0, "success": True, "steps": 3}])
+    before = _files(tmp_path)
+    message = ("holds episode files but no run.json" if kind == "no-run-json"
+               else f"holds a {kind.removeprefix('old-')} run .*not a trace run")
+    with pytest.raises(ValueError, match=f"{message}.*record into another trace_dir"):
+        TraceRecorder(tmp_path)
+    assert _files(tmp_path) == before  # run.json, the episode file and no new .lock: untouched
+
+
+def test_another_strategy_under_the_same_unit_is_refused(tmp_path):
+    """Learnt on attach: checked at attach; given at construction: checked at construction."""
+    with TraceRecorder(tmp_path) as first:
+        executor = first.attach(dvac.DVACExecutor(ScriptedPolicy(), dvac.DVAC(alpha=2.0, tail=3), num_envs=2))
+        run_episodes(executor, first, [9, 9])
+    before = _files(tmp_path)
+    (record,) = {json.dumps(r["fingerprint"]) for r in map(json.loads, first.path.read_text().splitlines())}
+    fingerprint = json.loads(record)
+    assert fingerprint["strategy"]["alpha"] == 2.0 and fingerprint["chunk_size"] == 8
+    assert fingerprint["versions"]["dvac"] == dvac.records.package_versions(["dvac"])["dvac"]
+
+    message = r"recorded\.jsonl holds 2 episode\(s\) recorded with a different strategy\.alpha \(recorded 2\.0, now 3\.0\)"
+    with TraceRecorder(tmp_path) as second:
+        with pytest.raises(ValueError, match=message):
+            second.attach(dvac.DVACExecutor(ScriptedPolicy(), dvac.DVAC(alpha=3.0, tail=3), num_envs=2))
+    with pytest.raises(ValueError, match=message):
+        TraceRecorder(tmp_path, strategy=dvac.DVACConfig(alpha=3.0, tail=3))
+    with pytest.raises(ValueError, match=r"different config\.checkpoint \(recorded null, now \"b\"\)"):
+        TraceRecorder(tmp_path, config={"checkpoint": "b"})
+    assert _files(tmp_path) == {**before, ".lock": _files(tmp_path)[".lock"]}  # no episode, no run.json change
+    with TraceRecorder(tmp_path) as same:  # the same strategy appends
+        executor = same.attach(dvac.DVACExecutor(ScriptedPolicy(), dvac.DVAC(alpha=2.0, tail=3), num_envs=2))
+        run_episodes(executor, same, [5, 5])
+    assert [ep.seed for ep in load_run(tmp_path).all_episodes] == [0, 1, 2, 3]
+
+
+def test_another_chunk_size_or_a_second_strategy_in_one_recorder_is_refused(tmp_path):
+    class Short(ScriptedPolicy):
+        chunk_size = 4
+
+    with TraceRecorder(tmp_path, strategy={"kind": "fixed", "n": 2}) as first:
+        _record_fixed(first)
+    with TraceRecorder(tmp_path, strategy={"kind": "fixed", "n": 2}) as second:
+        executor = second.attach(dvac.FixedHorizon(Short(), 2, num_envs=1))
+        with pytest.raises(ValueError, match=r"different chunk_size \(recorded 8, now 4\)"):
+            executor.act(obs_at(0, (0,)))
+        assert second.open_episodes() == []
+    with TraceRecorder(tmp_path / "two") as recorder:
+        recorder.attach(dvac.FixedHorizon(ScriptedPolicy(), 2, num_envs=1))
+        with pytest.raises(ValueError, match=r"different strategy\.n \(before 2, now 3\)"):
+            recorder.attach(dvac.FixedHorizon(ScriptedPolicy(), 3, num_envs=1))
+
+
+def test_episodes_without_a_fingerprint_are_not_appended_to(tmp_path):
+    with TraceRecorder(tmp_path) as first:
+        (record,) = _record_fixed(first)
+    del record["fingerprint"]
+    first.path.write_text(json.dumps(record) + "\n")  # as an older dvac wrote it
+    with pytest.raises(ValueError, match=r"holds 1 episode\(s\) without a fingerprint"):
+        TraceRecorder(tmp_path)
+
+
+def test_one_recorder_per_directory_at_a_time(tmp_path):
+    """Two recorders of one unit would both number their episodes from 0: the second is refused until the
+    first is closed (close(), a with block, or garbage collection)."""
+    import gc
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from dvac.rundir import RunDirLocked
+
+    first = TraceRecorder(tmp_path)
+    with pytest.raises(RunDirLocked, match="held by another TraceRecorder of this process.*close\\(\\) it"):
+        TraceRecorder(tmp_path)
+    with pytest.raises(RunDirLocked, match="held by another TraceRecorder of this process"):
+        TraceRecorder(tmp_path, method="other")  # a directory, not a unit, has one writer
+    src = str(Path(dvac.__file__).resolve().parents[1])
+    child = subprocess.run(
+        [sys.executable, "-c", "import sys; from dvac.recording import TraceRecorder; TraceRecorder(sys.argv[1])",
+         str(tmp_path)], capture_output=True, text=True, timeout=120,
+        env={**__import__("os").environ, "PYTHONPATH": src})
+    assert child.returncode != 0 and "RunDirLocked" in child.stderr and "in use by another dvac process" in child.stderr
+    _record_fixed(first, envs=2)
+    first.close()
+    with pytest.raises(ValueError, match="is closed"):
+        first.end_episode(0, success=True)
+
+    with TraceRecorder(tmp_path) as second:
+        _record_fixed(second)
+    third = TraceRecorder(tmp_path)
+    _record_fixed(third)  # attached: it and its executor refer to each other
+    del third
+    gc.collect()
+    fourth = TraceRecorder(tmp_path)
+    _record_fixed(fourth)
+    fourth.close()
+    assert [ep.seed for ep in load_run(tmp_path).all_episodes] == [0, 1, 2, 3, 4]
+
+
+def test_no_phantom_episode_for_an_environment_without_one(tmp_path):
+    """end_episode(7) on a 2-env executor, or ending one episode twice, would add a 0-step episode."""
+    recorder = TraceRecorder(tmp_path)
+    executor = recorder.attach(dvac.FixedHorizon(ScriptedPolicy(), 4, num_envs=2))
+    for t in range(6):
+        executor.act(obs_at(t, (0, 1)))
+    with pytest.raises(ValueError, match=r"env_id=7 has no open episode \(open episodes: env_ids \[0, 1\]\)"):
+        recorder.end_episode(7, success=True)
+    with pytest.raises(ValueError, match="operating must hold 6 labels"):
+        recorder.end_episode(1, success=True, operating=[1])
+    written = recorder.end_episode(1, success=True)  # a refused call leaves the episode open
+    assert written["steps"] == 6 and written["policy_calls"] == 2
+    with pytest.raises(ValueError, match=r"env_id=1 has no open episode \(open episodes: env_ids \[0\]\)"):
+        recorder.end_episode(1, success=True)
+    zero = recorder.end_episode(0, success=False, steps=0)  # the one episode written without a call
+    assert zero["policy_calls"] == 0 and zero["trace"] == []
+    run = load_run(tmp_path)
+    assert [(ep.steps, ep.policy_calls) for ep in run.all_episodes] == [(6, 2), (0, 0)]
+    recorder.close()

@@ -18,6 +18,10 @@ the benchmark's own episode schema (:func:`dvac.records.episode_record`, appende
     TRACE_DIR/episodes/<task>__<condition>__<method>.jsonl   one finished episode per line
 
 is a run directory like a benchmark's (:mod:`dvac.rundir`), so ``dvac analyze`` / ``dvac calibrate`` / ``dvac report`` read it.
+A recorder refuses a directory written by ``dvac bench`` / ``dvac eval``, holds the directory's lock for
+its life (one writer at a time, see :class:`TraceRecorder`), and stamps every record with a
+``fingerprint`` (task, condition, method, strategy, chunk size, ``config`` and the dvac version): it
+appends to a unit's file only when that file's records carry the same one.
 Optional per-step labels: ``operating`` (the phase, 1 = OPERATING, as the benchmark labels it; without
 it the episode is written all-MOVING and flagged ``phase_labelled: false``) and any other ``labels``.
 NumPy and the standard library only.
@@ -25,6 +29,8 @@ NumPy and the standard library only.
 
 from __future__ import annotations
 
+import contextlib
+import json
 import math
 import os
 import time
@@ -39,16 +45,47 @@ from ._validate import is_int, require_bool, require_float, require_int
 from .execution.base import ChunkExecutor, ChunkOutput, DecisionRecord
 from .execution.fixed import FixedHorizon
 from .records import (
+    canonical_json,
     episode_record,
+    first_difference,
     package_versions,
     read_jsonl,
     trace_entry,
     write_episodes,
 )
 from .rule import DVAC, DVACConfig
-from .rundir import UnitKey, check_name, episodes_path, read_plan, write_plan
+from .rundir import (
+    LOCK_FILE,
+    RunDirLocked,
+    UnitKey,
+    check_kind,
+    check_name,
+    episodes_path,
+    lock_run_dir,
+    read_plan,
+    write_plan,
+)
 
-__all__ = ["TraceRecorder"]
+__all__ = ["TraceRecorder", "TRACE_FINGERPRINT_VERSION"]
+
+TRACE_FINGERPRINT_VERSION = 1
+"""Bumped when the trace fingerprint's content changes (a unit recorded with another version is not appended to)."""
+
+
+def _learnt_strategy(executor: ChunkExecutor) -> dict[str, Any] | None:
+    """The strategy an executor reveals: a DVAC rule's config or a fixed horizon; None for any other."""
+    rule = getattr(executor, "rule", None)
+    if isinstance(rule, DVAC):
+        return {"kind": "dvac", **rule.config.to_dict()}
+    if isinstance(executor, FixedHorizon):
+        return {"kind": "fixed", "n": executor.n}
+    return None
+
+
+def _show(value: Any) -> str:
+    """A JSON value shortened for a one-line message."""
+    text = json.dumps(value, separators=(",", ":"))
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _strategy(strategy: Any) -> dict[str, Any] | None:
@@ -112,6 +149,19 @@ class TraceRecorder:
 
     One recorder writes one unit ``(task, condition, method)``: one JSONL file of episodes. Recording
     again into the same directory appends: new episodes get ``seed`` numbers after the existing ones.
+
+    One writer at a time: a recorder holds the directory's lock (:func:`dvac.rundir.lock_run_dir`) from its
+    construction until :meth:`close`, the end of a ``with TraceRecorder(...) as recorder:`` block, or its
+    garbage collection. A second recorder on the same directory, in this process or another, is refused
+    at construction (:class:`dvac.rundir.RunDirLocked`, one line) instead of numbering its episodes from
+    the same seed as the first one (the loader keeps one episode per seed, so one of them would be lost).
+    Close a recorder before opening the next one on its directory; do not rely on garbage collection, since
+    an attached recorder and its executor refer to each other and are only freed by Python's cycle collector.
+
+    Refused at construction (ValueError, one line): a directory written by ``dvac bench`` or ``dvac eval``
+    (or holding episode files without a ``run.json``), and an existing episode file whose records carry
+    another ``fingerprint`` (another strategy, ``config``, chunk size or dvac version under the same unit
+    name; checked again when :meth:`attach` learns the strategy and when the first call tells the chunk size).
     """
 
     def __init__(
@@ -127,31 +177,39 @@ class TraceRecorder:
     ) -> None:
         """
         Args:
-            trace_dir: the directory to write (created; an existing trace of the same unit is appended to).
+            trace_dir: the directory to write (created; an existing trace of the same unit is appended to
+                when its records carry the same fingerprint).
             task, condition, method: the unit's names (they name the episode file; no '__' or '/').
             strategy: what decided N_exec online; default: learnt from the executor on :meth:`attach`
                 (a DVAC rule's config, or ``{"kind": "fixed", "n": n}``). ``dvac analyze`` replays a
                 ``"dvac"`` strategy on its own traces as a consistency check.
             control_period_s: seconds per control step (for the report's time table); None if unknown.
-            config: anything else worth keeping in ``run.json`` (policy name, checkpoint, ...).
+            config: anything else worth keeping in ``run.json`` (policy name, checkpoint, ...); it is part of
+                the fingerprint, so a unit is not appended to with another one.
+
+        Raises:
+            ValueError: a bad argument, a directory of another kind, or a unit recorded with another
+                fingerprint (one line naming the directory or file and what differs).
+            RunDirLocked: another recorder (or dvac process) holds the directory.
         """
         self.trace_dir = Path(trace_dir)
         self.task = check_name("task", task)
         self.condition = check_name("condition", condition)
         self.method = check_name("method", method)
         self.strategy = _strategy(strategy)
+        self._strategy_given = self.strategy is not None
         self.control_period_s = None if control_period_s is None else require_float(
             "control_period_s", control_period_s, positive=True)
         if config is not None and not isinstance(config, Mapping):
             raise ValueError(f"config must be a mapping or None, got config={config!r}")
         self.config = dict(config or {})
+        try:
+            canonical_json(self.config)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"config must hold JSON values only (it goes to run.json and each record's "
+                             f"fingerprint), got config={self.config!r}: {err}") from err
         self.key = UnitKey(self.task, self.condition, self.method)
         self.path = episodes_path(self.trace_dir, self.key)
-        existing = read_jsonl(self.path)
-        self.episodes_written = len(existing)
-        self._next_seed = 1 + max((int(r.get("seed", -1)) for r in existing), default=-1)
-        self._latencies = [float(c.get("latency_s")) for r in existing for c in r.get("trace", [])
-                           if isinstance(c.get("latency_s"), int | float)]
         self._open: dict[tuple[int, int, int], _Open] = {}  # (generation, env_id, executor episode) -> calls
         self._generation = 0
         self._executor: ChunkExecutor | None = None
@@ -160,7 +218,122 @@ class TraceRecorder:
         self._call_latency: float | None = None
         self._call_nfe = 0
         self._chunk_size: int | None = None
-        self._write_run_json()
+        self.episodes_written = 0
+        self._versions = {"dvac": package_versions(["dvac"])["dvac"]}
+        self._lock: contextlib.ExitStack | None = contextlib.ExitStack()
+        self._check_kind()  # before the lock: a directory of another kind is left untouched, .lock included
+        self._acquire()
+        try:
+            self._check_kind()  # again, now that no other dvac writer can change it
+            existing = read_jsonl(self.path)
+            self.episodes_written = len(existing)
+            self._next_seed = 1 + max((int(r.get("seed", -1)) for r in existing), default=-1)
+            self._latencies = [float(c.get("latency_s")) for r in existing for c in r.get("trace", [])
+                               if isinstance(c.get("latency_s"), int | float)]
+            self._recorded: list[tuple[Any, int]] = []  # (fingerprint, episodes carrying it), distinct
+            for record in existing:
+                recorded = canonical_json(record.get("fingerprint"))
+                for i, (known, count) in enumerate(self._recorded):
+                    if known == recorded:
+                        self._recorded[i] = (known, count + 1)
+                        break
+                else:
+                    self._recorded.append((recorded, 1))
+            self._check_fingerprint()
+            self._write_run_json(initial=True)
+        except BaseException:
+            self.close()
+            raise
+
+    # ------------------------------------------------------------------------------------------ life
+    @property
+    def closed(self) -> bool:
+        """True once :meth:`close` released the directory (no more episodes can be written)."""
+        return not hasattr(self, "_lock") or self._lock is None
+
+    def close(self) -> None:
+        """Release the directory's lock; episodes still open are dropped unwritten (idempotent).
+
+        Decisions an attached executor makes afterwards are not recorded, and :meth:`end_episode` refuses.
+        """
+        lock = getattr(self, "_lock", None)
+        if lock is None:
+            return
+        self._lock = None
+        self._open.clear()
+        lock.close()
+
+    def __enter__(self) -> TraceRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        self.close()
+
+    def _acquire(self) -> None:
+        """Hold the directory's lock until :meth:`close` (a second holder in this process is named as such)."""
+        assert self._lock is not None
+        try:
+            self._lock.enter_context(lock_run_dir(self.trace_dir))
+        except RunDirLocked as err:
+            try:
+                holder = (self.trace_dir / LOCK_FILE).read_text().strip()
+            except OSError:
+                holder = ""
+            if holder != str(os.getpid()):
+                raise
+            raise RunDirLocked(
+                f"trace directory {str(self.trace_dir)!r} is held by another TraceRecorder of this process "
+                f"(pid {holder}): close() it (or record in a 'with TraceRecorder(...)' block) before opening "
+                f"another one on the same directory"
+            ) from err
+
+    def _require_open(self) -> None:
+        if self.closed:
+            raise ValueError(f"this TraceRecorder of {self.path} is closed: open a new one to record more")
+
+    def _check_kind(self) -> None:
+        check_kind(self.trace_dir, "trace", way_out="record into another trace_dir")
+
+    # ------------------------------------------------------------------------------------------ fingerprint
+    def _fingerprint(self, *, final: bool = False) -> dict[str, Any]:
+        """What the unit's records must share; ``strategy`` / ``chunk_size`` are None until known (``final``:
+        the values an episode written now records)."""
+        strategy = self.strategy
+        if final and strategy is None:
+            strategy = {"kind": "recorded"}
+        chunk_size = self._chunk_size
+        if final and chunk_size is None:
+            chunk_size = 1
+        return canonical_json({
+            "version": TRACE_FINGERPRINT_VERSION,
+            "source": "dvac.recording.TraceRecorder",
+            "task": self.task,
+            "condition": self.condition,
+            "method": self.method,
+            "strategy": strategy,
+            "chunk_size": chunk_size,
+            "config": self.config,
+            "versions": self._versions,
+        })
+
+    def _check_fingerprint(self, *, final: bool = False) -> None:
+        """Refuse (ValueError, one line naming the file and the first differing field) when the unit's
+        recorded episodes carry another fingerprint; fields not known yet are not compared."""
+        current = {k: v for k, v in self._fingerprint(final=final).items() if v is not None}
+        way_out = "record under another method name or into another trace_dir"
+        for recorded, count in self._recorded:
+            if not isinstance(recorded, dict):
+                raise ValueError(f"{self.path} holds {count} episode(s) without a fingerprint (recorded by an "
+                                 f"older dvac), which cannot be checked against this recording; {way_out}")
+            difference = first_difference({k: recorded.get(k) for k in current}, current)
+            if difference is not None:
+                name, old, new = difference
+                raise ValueError(f"{self.path} holds {count} episode(s) recorded with a different {name} "
+                                 f"(recorded {_show(old)}, now {_show(new)}): appending would mix two "
+                                 f"recordings in one unit; {way_out}")
 
     # ------------------------------------------------------------------------------------------ switching on
     def attach(self, executor: ChunkExecutor) -> ChunkExecutor:
@@ -168,17 +341,27 @@ class TraceRecorder:
 
         Returns the executor. Attaching another executor later (e.g. after a batch-size change) keeps the
         episodes still open on the previous one; :meth:`end_episode` closes the oldest open one first.
+        Without a ``strategy`` given at construction, the executor's (a DVAC rule's config or a fixed
+        horizon) is learnt here; an executor with another strategy than one learnt before, or than the
+        unit's recorded episodes carry, is refused (ValueError naming the differing field).
         """
         if not isinstance(executor, ChunkExecutor):
             raise ValueError(f"executor must be a dvac.ChunkExecutor (DVACExecutor, FixedHorizon, ...), "
                              f"got {type(executor).__name__}")
-        if self.strategy is None:
-            rule = getattr(executor, "rule", None)
-            if isinstance(rule, DVAC):
-                self.strategy = {"kind": "dvac", **rule.config.to_dict()}
-            elif isinstance(executor, FixedHorizon):
-                self.strategy = {"kind": "fixed", "n": executor.n}
-            self._write_run_json()
+        self._require_open()
+        if not self._strategy_given:
+            learnt = _learnt_strategy(executor)
+            if self.strategy is not None and learnt != self.strategy:
+                name, old, new = first_difference(self.strategy, learnt) or ("value", self.strategy, learnt)
+                name = "strategy" if name == "value" else f"strategy.{name}"
+                raise ValueError(f"{self.path} is being recorded with strategy {_show(self.strategy)}; the "
+                                 f"executor attached now has a different {name} (before {_show(old)}, now "
+                                 f"{_show(new)}): one unit holds one strategy; record it with another recorder "
+                                 f"and method name")
+            if learnt is not None and self.strategy is None:
+                self._check_fingerprint_of(learnt)
+                self.strategy = learnt
+                self._write_run_json()
         previous = executor.on_decision
         if previous is not None and previous in self._hooks:
             return executor  # already attached
@@ -196,14 +379,29 @@ class TraceRecorder:
         self._executor = executor
         return executor
 
+    def _check_fingerprint_of(self, strategy: dict[str, Any]) -> None:
+        """:meth:`_check_fingerprint` as if ``strategy`` were the recorder's (it becomes so only if it passes)."""
+        before, self.strategy = self.strategy, strategy
+        try:
+            self._check_fingerprint()
+        finally:
+            self.strategy = before
+
     def on_decision(self, record: DecisionRecord) -> None:
         """Keep one decision (the executor's ``on_decision`` hook; :meth:`attach` installs it)."""
+        if self.closed:
+            return  # closed: nothing more is written (end_episode refuses)
         if record.variance is None or record.v_total is None:
             raise ValueError("a trace needs the denoising variance of every call: the policy's predict_chunk "
                              "returned ChunkOutput(variance=None, estimates=None)")
         horizon = len(record.variance)
         if self._chunk_size is None:
             self._chunk_size = horizon
+            try:
+                self._check_fingerprint()
+            except ValueError:
+                self._chunk_size = None
+                raise
         elif horizon != self._chunk_size:
             raise ValueError(f"one trace holds one chunk size: got H={horizon} after H={self._chunk_size}")
         if self._call_latency is None and self._call_started is not None:
@@ -235,6 +433,12 @@ class TraceRecorder:
     ) -> dict[str, Any]:
         """Close the oldest open episode of ``env_id`` and append it to the trace (fsynced).
 
+        An episode opens at its first recorded policy call. Every episode that took a step has one (the
+        first ``act`` after a reset finds an empty queue and queries the policy), so an ``env_id`` without
+        an open episode (out of the executor's range, already ended, or never stepped since the recorder
+        was attached) is refused rather than written as an episode of 0 steps that every mean would count.
+        The one episode written with no call is one whose ``steps=0`` cuts every call it made.
+
         Args:
             env_id: the environment (row of the executor) whose episode ended.
             success: whether it succeeded.
@@ -250,18 +454,28 @@ class TraceRecorder:
 
         Returns:
             The record written.
+
+        Raises:
+            ValueError: a bad argument, no open episode for ``env_id`` (naming the open ones), or a closed
+                recorder.
         """
         require_int("env_id", env_id, low=0)
         success = require_bool("success", success)
+        self._require_open()
+        if "fingerprint" in extra:
+            raise ValueError("extra must not hold 'fingerprint': the recorder writes it")
         key = next((k for k, ep in self._open.items() if ep.env_id == env_id), None)
-        calls = self._open.pop(key).calls if key is not None else []
+        if key is None:
+            raise ValueError(f"env_id={env_id} has no open episode (open episodes: env_ids {self.open_episodes()}): "
+                             f"an episode opens at its first recorded policy call and is ended once")
+        calls = self._open[key].calls
         if steps is None:
             executor = self._executor
-            if (key is not None and executor is not None and key[0] == self._generation
+            if (executor is not None and key[0] == self._generation
                     and env_id < executor.num_envs and int(executor.episode[env_id]) == key[2]):
                 steps = int(executor.steps[env_id])
             else:
-                steps = calls[-1].step + calls[-1].n_exec if calls else 0
+                steps = calls[-1].step + calls[-1].n_exec
         steps = require_int("steps", steps, low=0)
         calls = [c for c in calls if c.step < steps]
         if steps_to_success is not None:
@@ -284,23 +498,28 @@ class TraceRecorder:
             seed = self._next_seed
         elif not is_int(seed) or seed < self._next_seed:
             raise ValueError(f"seed must be an integer >= {self._next_seed} (earlier seeds are taken), got seed={seed!r}")
+        self._check_fingerprint(final=True)
+        fingerprint = self._fingerprint(final=True)
+        del self._open[key]  # every check passed: the episode is written now
         self._next_seed = int(seed) + 1
-        horizon = self._chunk_size if self._chunk_size is not None else 1
-        strategy = self.strategy or {"kind": "recorded"}
         record = episode_record(
-            task=self.task, condition=self.condition, method=self.method, strategy=strategy, seed=int(seed),
-            success=success, steps=steps, steps_to_success=steps_to_success, policy_calls=len(calls),
-            nfe=sum(c.nfe for c in calls), exec_lengths=[min(c.n_exec, steps - c.step) for c in calls],
+            task=self.task, condition=self.condition, method=self.method, strategy=fingerprint["strategy"],
+            seed=int(seed), success=success, steps=steps, steps_to_success=steps_to_success,
+            policy_calls=len(calls), nfe=sum(c.nfe for c in calls),
+            exec_lengths=[min(c.n_exec, steps - c.step) for c in calls],
             inference_time_s=float(sum(c.latency_s for c in calls if math.isfinite(c.latency_s))),
-            sim_time_s=require_float("sim_time_s", sim_time_s, low=0.0), chunk_size=horizon,
+            sim_time_s=require_float("sim_time_s", sim_time_s, low=0.0), chunk_size=fingerprint["chunk_size"],
             operating=phase.tolist(),
             trace=[trace_entry(step=c.step, n_exec=c.n_exec, tau=c.tau, v_total=c.v_total, variance=c.variance,
                                nfe=c.nfe, latency_s=c.latency_s if math.isfinite(c.latency_s) else None,
                                call_index=c.call_index) for c in calls],
             env_id=env_id, phase_labelled=labelled, **({"labels": per_step} if per_step else {}), **extra,
+            fingerprint=fingerprint,
         )
         write_episodes(self.path, [record])
         self.episodes_written += 1
+        if not self._recorded or self._recorded[-1][0] != fingerprint:
+            self._recorded.append((fingerprint, 1))
         self._latencies += [c.latency_s for c in calls if math.isfinite(c.latency_s)]
         self._write_run_json()
         return record
@@ -331,12 +550,22 @@ class TraceRecorder:
         return out
 
     # ------------------------------------------------------------------------------------------ internals
-    def _write_run_json(self) -> None:
-        # Several recorders (units) may share a directory: each keeps its own entry under config["units"].
+    def _write_run_json(self, *, initial: bool = False) -> None:
+        # Several recorders (units) may share a directory, one after the other (each holds its lock while
+        # open): each keeps its own entry under config["units"]. ``initial``: at construction, only a new
+        # directory or unit is written (an existing entry matches this recorder, its strategy perhaps
+        # not known yet), so a recorder refused later leaves run.json as it was.
         try:
-            units = dict(read_plan(self.trace_dir).config.get("units", {}))
-        except (OSError, ValueError, AttributeError):
+            plan = read_plan(self.trace_dir)
+        except FileNotFoundError:
             units = {}
+        else:
+            units = plan.config.get("units", {})
+            if not isinstance(units, Mapping):
+                raise ValueError(f"{plan.path}: config.units must be a JSON object, got {units!r}")
+            units = dict(units)
+            if initial and self.key.stem in units:
+                return
         units[self.key.stem] = {"strategy": self.strategy, **self.config}
         latencies = [x for x in self._latencies if math.isfinite(x)]
         write_plan(
