@@ -96,3 +96,30 @@ def test_multi_task_checkpoint_conditions_on_the_task(tmp_path):
     bad = WorkUnit(**{**unit.to_dict(), "task": "door-open-v3", "seeds": (1_000_000,)})
     with pytest.raises(ValueError, match="does not list task 'door-open-v3'"):
         run_unit(bad)
+
+
+@pytest.mark.parametrize("method", ["fixed-16", "oracle-shadow-eps0"])
+def test_exec_lengths_are_what_was_executed(tmp_path, method):
+    """The episode's end cuts its last chunk: the actions executed sum to the steps taken (fixed-16 used to
+    log 16 + 16 in a 20-step episode; the shadow oracle the last adopted chunk's whole length), while the
+    trace's n_exec stays what the strategy decided. eps=0 adopts a new chunk at (almost) every step."""
+    from bench.policies import TINY, make_checkpoint
+
+    checkpoint = make_checkpoint(tmp_path / "h16", **{**TINY, "chunk_size": 16})
+    unit = WorkUnit(run_dir=str(tmp_path / "run"), checkpoint=str(checkpoint), task="reach-v3", condition="clean",
+                    method=method, seeds=(1_000_000, 1_000_001),
+                    env={"max_episode_steps": 20, "terminate_on_success": False},
+                    eval={"num_envs": 2, "num_steps": 4, "tail": 3})
+    run_unit(unit)
+    records = read_jsonl(unit.path)
+    assert len(records) == 2
+    for r in records:
+        decided = [t["n_exec"] for t in r["trace"] if t.get("adopted", True)]
+        assert r["steps"] == 20 and sum(r["exec_lengths"]) == 20
+        assert len(r["exec_lengths"]) == r["policy_calls"] == len(decided)
+        assert all(0 <= e <= d for e, d in zip(r["exec_lengths"], decided, strict=True))
+        if method == "fixed-16":
+            assert r["exec_lengths"] == [16, 4] and decided == [16, 16]
+        else:
+            assert r["exec_lengths"][:-1] == decided[:-1] and decided[-1] == 16 > r["exec_lengths"][-1]
+            assert r["queries"] == 20 and r["policy_calls"] > 10  # mean N_exec = 20 / policy_calls, < 2

@@ -47,11 +47,16 @@ def _check_costs(rec, method):
     else:
         assert rec["queries"] == len(trace)
     assert rec["policy_calls"] == len(adopted) == len(rec["exec_lengths"])
-    assert rec["exec_lengths"] == [e["n_exec"] for e in adopted]
+    # executed = decided up to the chunk the episode's end cuts; any later one (still in flight) ran 0
+    decided = [e["n_exec"] for e in adopted]
+    executed = rec["exec_lengths"]
+    cut = next((i for i, (e, d) in enumerate(zip(executed, decided, strict=True)) if e != d), len(decided))
+    assert executed[:cut] == decided[:cut] and all(e == 0 for e in executed[cut + 1:])
+    assert cut == len(decided) or 0 <= executed[cut] < decided[cut]
     assert all(e["n_exec"] == 0 for e in trace if not e.get("adopted", True))
     steps = [e["step"] for e in trace]
     assert steps == sorted(set(steps)) and steps[0] == 0
-    assert sum(rec["exec_lengths"]) >= rec["steps"]  # the last chunk may be cut by the episode's end
+    assert sum(rec["exec_lengths"]) == rec["steps"]
     if samples == 1:
         assert rec["nfe"] == NUM_STEPS * rec["queries"]
     Episode.from_record(rec, where=method)  # the analysis reads it

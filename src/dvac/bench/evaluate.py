@@ -314,7 +314,7 @@ def _episode_record(
         queries=int(executor.queries[slot]),
         samples=int(executor.samples[slot]),
         latency_steps=int(executor.latency),
-        exec_lengths=executor.exec_lengths[slot],
+        exec_lengths=_executed_lengths(executor.exec_lengths[slot], int(summary.length)),
         inference_time_s=inference_s,
         sim_time_s=sim_s,
         chunk_size=horizon,
@@ -326,6 +326,21 @@ def _episode_record(
                for d in decisions],
         fingerprint=fingerprint,
     )
+
+
+def _executed_lengths(queued: list[int], steps: int) -> list[int]:
+    """Actions executed from each adopted chunk (C,) of an episode of ``steps`` control steps.
+
+    ``queued`` (C,): what each adopted chunk was queued to run (the executor's ``exec_lengths``, already
+    cut where a later chunk replaced it). The chunks run back to back, so the episode's end cuts the last
+    one, and under latency a chunk that had not taken over yet runs 0. A shadow query that was not adopted
+    has no entry: it executes nothing and is no policy call.
+    """
+    executed, left = [], steps
+    for n in queued:
+        executed.append(min(int(n), left))
+        left -= executed[-1]
+    return executed
 
 
 POLICY_BATCH_BLOCK = 8
