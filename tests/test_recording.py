@@ -343,3 +343,30 @@ def test_no_phantom_episode_for_an_environment_without_one(tmp_path):
     run = load_run(tmp_path)
     assert [(ep.steps, ep.policy_calls) for ep in run.all_episodes] == [(6, 2), (0, 0)]
     recorder.close()
+
+
+def test_exec_lengths_count_adopted_chunks_and_what_they_ran(tmp_path):
+    """A shadow oracle's non-adopted queries are no policy calls and execute nothing; a replan or, under
+    latency, the next chunk taking over cuts a chunk: the executed lengths sum to the steps taken."""
+    from dvac.execution import ShadowOracle
+
+    with TraceRecorder(tmp_path / "shadow", strategy={"kind": "oracle-shadow", "eps": 0.035}) as recorder:
+        # both action dimensions grow by 0.01 per step: the shadow plan departs by 0.01 sqrt(2) per step
+        executor = recorder.attach(ShadowOracle(ScriptedPolicy(), 0.035, num_envs=1))
+        for t in range(10):
+            executor.act(obs_at(t, (0,)))
+        record = recorder.end_episode(0, success=True)
+    assert record["steps"] == 10 and len(record["trace"]) == 10  # every query is in the trace
+    assert [c["step"] for c in record["trace"] if c.get("adopted", True)] == [0, 3, 6, 9]
+    assert record["policy_calls"] == 4 and record["exec_lengths"] == [3, 3, 3, 1]
+    assert [c["n_exec"] for c in record["trace"] if c.get("adopted", True)] == [8, 8, 8, 8]  # what it decided
+
+    with TraceRecorder(tmp_path / "latency") as recorder:
+        executor = recorder.attach(dvac.FixedHorizon(ScriptedPolicy(), 4, num_envs=1))
+        executor.latency = 2  # a chunk planned at step t takes over at t + 2
+        for t in range(10):
+            executor.act(obs_at(t, (0,)))
+        record = recorder.end_episode(0, success=True)
+    assert [(c["step"], c.get("offset", 0)) for c in record["trace"]] == [(0, 0), (2, 2), (6, 2)]
+    assert record["exec_lengths"] == [4, 4, 2] and sum(record["exec_lengths"]) == record["steps"] == 10
+    assert len(load_run(tmp_path / "latency").all_episodes) == 1

@@ -114,6 +114,20 @@ class _Call:
     nfe: int
     latency_s: float
     call_index: int
+    adopted: bool = True
+    offset: int = 0
+
+
+def _executed(calls: Sequence[_Call], steps: int) -> list[int]:
+    """Actions executed from the chunk of each adopted call (one entry per adopted call), ``steps`` in all.
+
+    A chunk takes over at its call's step plus its offset (under latency) and runs its ``n_exec`` actions,
+    unless the next adopted chunk takes over first (a shadow oracle's replan, a latency cut) or the episode
+    ends (a chunk still in flight then runs 0). A query whose chunk was not adopted has no entry.
+    """
+    adopted = [c for c in calls if c.adopted]
+    starts = [c.step + c.offset for c in adopted] + [steps]
+    return [max(0, min(c.n_exec, starts[i + 1] - starts[i], steps - starts[i])) for i, c in enumerate(adopted)]
 
 
 @dataclass
@@ -411,7 +425,8 @@ class TraceRecorder:
         episode = self._open.setdefault(key, _Open(env_id=int(record.env_id)))
         episode.calls.append(_Call(step=int(record.step), n_exec=int(record.n_exec), tau=record.tau,
                                    v_total=float(record.v_total), variance=list(record.variance),
-                                   nfe=self._call_nfe, latency_s=latency, call_index=int(record.call_index)))
+                                   nfe=self._call_nfe, latency_s=latency, call_index=int(record.call_index),
+                                   adopted=bool(record.adopted), offset=int(record.offset)))
 
     # ------------------------------------------------------------------------------------------- episodes
     def open_episodes(self) -> list[int]:
@@ -444,7 +459,7 @@ class TraceRecorder:
             success: whether it succeeded.
             steps: control steps the episode took; calls planned at or after it are dropped (LeRobot's
                 ``rollout`` keeps stepping finished environments). Default: the executor's own count when
-                the episode is still its current one, else the last call's step plus its N_exec.
+                the episode is still its current one, else where the last adopted chunk's actions run out.
             steps_to_success: the step at which success was reached, if known.
             operating: optional per-step phase labels (``steps`` of them; 1/True = OPERATING).
             labels: optional other per-step labels, ``{name: steps values}``, stored under ``"labels"``.
@@ -474,8 +489,9 @@ class TraceRecorder:
             if (executor is not None and key[0] == self._generation
                     and env_id < executor.num_envs and int(executor.episode[env_id]) == key[2]):
                 steps = int(executor.steps[env_id])
-            else:
-                steps = calls[-1].step + calls[-1].n_exec
+            else:  # where the last adopted chunk's actions run out
+                last = next((c for c in reversed(calls) if c.adopted), calls[-1])
+                steps = last.step + last.offset + last.n_exec
         steps = require_int("steps", steps, low=0)
         calls = [c for c in calls if c.step < steps]
         if steps_to_success is not None:
@@ -505,14 +521,15 @@ class TraceRecorder:
         record = episode_record(
             task=self.task, condition=self.condition, method=self.method, strategy=fingerprint["strategy"],
             seed=int(seed), success=success, steps=steps, steps_to_success=steps_to_success,
-            policy_calls=len(calls), nfe=sum(c.nfe for c in calls),
-            exec_lengths=[min(c.n_exec, steps - c.step) for c in calls],
+            policy_calls=sum(c.adopted for c in calls), nfe=sum(c.nfe for c in calls),
+            exec_lengths=_executed(calls, steps),
             inference_time_s=float(sum(c.latency_s for c in calls if math.isfinite(c.latency_s))),
             sim_time_s=require_float("sim_time_s", sim_time_s, low=0.0), chunk_size=fingerprint["chunk_size"],
             operating=phase.tolist(),
             trace=[trace_entry(step=c.step, n_exec=c.n_exec, tau=c.tau, v_total=c.v_total, variance=c.variance,
                                nfe=c.nfe, latency_s=c.latency_s if math.isfinite(c.latency_s) else None,
-                               call_index=c.call_index) for c in calls],
+                               call_index=c.call_index, **({} if c.adopted else {"adopted": False}),
+                               **({"offset": c.offset} if c.offset else {})) for c in calls],
             env_id=env_id, phase_labelled=labelled, **({"labels": per_step} if per_step else {}), **extra,
             fingerprint=fingerprint,
         )
