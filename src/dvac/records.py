@@ -217,6 +217,11 @@ def episode_record(
     """The JSON object of one finished episode (see :data:`EPISODE_FIELDS`); ``extra`` fields follow them.
 
     ``trace`` entries are the dicts of :func:`trace_entry`; ``operating`` is one 0/1 phase label per step.
+    ``exec_lengths``: one entry per adopted chunk (``policy_calls`` of them), the actions actually executed
+    from it: the episode's end cuts the last one (so they sum to ``steps``), and under latency a chunk still
+    in flight at the end has 0; a query whose chunk was not adopted (a shadow query) has no entry. A trace
+    entry's ``n_exec`` is what the strategy *decided* at that call: the actions queued from its chunk (0 when
+    not adopted), not cut by the episode's end.
     """
     record = {
         "task": str(task),

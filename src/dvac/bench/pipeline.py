@@ -397,6 +397,8 @@ def plan_eval(
 
     task = resolve_task(task)
     EnvConfig(task=task, condition=condition, max_episode_steps=max_episode_steps)
+    for method in methods:  # a misspelt method is refused before the checkpoint is read
+        parse_method(method)
     checkpoint = Path(checkpoint)
     document = _check_checkpoint(checkpoint)
     horizon = int(document["policy_config"].get("chunk_size", 0))
