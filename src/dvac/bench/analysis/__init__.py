@@ -59,6 +59,7 @@ from dvac.bench.analysis.offline_replay import (
     ReplaySettings,
     default_sweep_settings,
     online_consistency,
+    phase_correlation,
     replay,
     sweep,
 )
@@ -67,7 +68,6 @@ from dvac.bench.analysis.phase_stats import (
     future_aligned_correlation,
     log10_vtotal_by_phase,
     phase_change_near,
-    phase_correlation,
     phase_label_stats,
     vtotal_phase_distribution,
 )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -9,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from dvac import DVAC
-from dvac.bench.analysis.phase_stats import phase_correlation
+from dvac.bench.analysis.phase_stats import correlation_entry
 from dvac.bench.analysis.run import Episode, Run, select_episodes, unique
 from dvac.rule import DVACConfig
 
@@ -18,6 +19,7 @@ __all__ = [
     "ReplaySettings",
     "ReplayResult",
     "replay",
+    "phase_correlation",
     "ALPHA_GRID",
     "TAU_GRID_SIZE",
     "default_sweep_settings",
@@ -155,6 +157,32 @@ def replay(
             tau_out[i] = tau[row, : calls[row]]
             vt_out[i] = v_total[row, : calls[row]]
     return ReplayResult(config, episodes, tuple(n_out), tuple(tau_out), tuple(vt_out))
+
+
+def phase_correlation(result: ReplayResult) -> dict[str, Any]:
+    """Point-biserial correlation between replayed ``N_exec`` per call and the phase at the call.
+
+    Returns:
+        ``{"pooled": entry, "per_task": {task: entry}}`` where an entry is ``{"r", "p", "neg_log10_p", "n",
+        "reason", "n_exec_mean", "n_exec_mean_moving", "n_exec_mean_operating"}``; ``reason`` is None unless
+        the correlation is undefined (then ``r`` and ``p`` are nan). Negative ``r`` = shorter chunks
+        while OPERATING, the behaviour the paper reports for DVAC.
+    """
+
+    def entry(n_exec: np.ndarray, phase: np.ndarray) -> dict[str, Any]:
+        out = correlation_entry(n_exec.astype(np.float64), phase)
+        out["n_exec_mean"] = float(n_exec.mean()) if n_exec.size else math.nan
+        out["n_exec_mean_moving"] = float(n_exec[phase == 0].mean()) if np.any(phase == 0) else math.nan
+        out["n_exec_mean_operating"] = float(n_exec[phase == 1].mean()) if np.any(phase == 1) else math.nan
+        return out
+
+    per_task = {}
+    for task in unique(ep.task for ep in result.episodes):
+        idx = [i for i, ep in enumerate(result.episodes) if ep.task == task]
+        n_exec = np.concatenate([result.n_exec[i] for i in idx])
+        phase = np.concatenate([result.episodes[i].call_phase for i in idx])
+        per_task[task] = entry(n_exec, phase)
+    return {"pooled": entry(*result.pooled()), "per_task": per_task}
 
 
 ALPHA_GRID = (0.5, 1.0, 1.5, 2.0, 2.5, 3.0, 4.0)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -12,11 +12,8 @@ from dvac._validate import require_int
 from dvac.bench.analysis.run import Episode, Run, unique
 from dvac.bench.stats import correlation_degeneracy, neg_log10, point_biserial
 
-if TYPE_CHECKING:
-    from dvac.bench.analysis.offline_replay import ReplayResult
-
 __all__ = [
-    "phase_correlation",
+    "correlation_entry",
     "episode_vtotal_correlation",
     "log10_vtotal_by_phase",
     "vtotal_phase_distribution",
@@ -26,36 +23,10 @@ __all__ = [
 ]
 
 
-def _correlation_entry(x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
+def correlation_entry(x: np.ndarray, y: np.ndarray) -> dict[str, Any]:
     """``{"r", "p", "neg_log10_p", "n", "reason"}`` for a point-biserial correlation of x against phase y."""
     r, p = point_biserial(x, y)
     return {"r": r, "p": p, "neg_log10_p": neg_log10(p), "n": int(x.size), "reason": correlation_degeneracy(x, y)}
-
-
-def phase_correlation(result: ReplayResult) -> dict[str, Any]:
-    """Point-biserial correlation between replayed ``N_exec`` per call and the phase at the call.
-
-    Returns:
-        ``{"pooled": entry, "per_task": {task: entry}}`` where an entry is ``{"r", "p", "neg_log10_p", "n",
-        "reason", "n_exec_mean", "n_exec_mean_moving", "n_exec_mean_operating"}``; ``reason`` is None unless
-        the correlation is undefined (then ``r`` and ``p`` are nan). Negative ``r`` = shorter chunks
-        while OPERATING, the behaviour the paper reports for DVAC.
-    """
-
-    def entry(n_exec: np.ndarray, phase: np.ndarray) -> dict[str, Any]:
-        out = _correlation_entry(n_exec.astype(np.float64), phase)
-        out["n_exec_mean"] = float(n_exec.mean()) if n_exec.size else math.nan
-        out["n_exec_mean_moving"] = float(n_exec[phase == 0].mean()) if np.any(phase == 0) else math.nan
-        out["n_exec_mean_operating"] = float(n_exec[phase == 1].mean()) if np.any(phase == 1) else math.nan
-        return out
-
-    per_task = {}
-    for task in unique(ep.task for ep in result.episodes):
-        idx = [i for i, ep in enumerate(result.episodes) if ep.task == task]
-        n_exec = np.concatenate([result.n_exec[i] for i in idx])
-        phase = np.concatenate([result.episodes[i].call_phase for i in idx])
-        per_task[task] = entry(n_exec, phase)
-    return {"pooled": entry(*result.pooled()), "per_task": per_task}
 
 
 def episode_vtotal_correlation(episodes: Sequence[Episode]) -> list[dict[str, Any]]:
@@ -67,7 +38,7 @@ def episode_vtotal_correlation(episodes: Sequence[Episode]) -> list[dict[str, An
     """
     out = []
     for ep in episodes:
-        entry = _correlation_entry(ep.v_total, ep.call_phase)
+        entry = correlation_entry(ep.v_total, ep.call_phase)
         out.append({"task": ep.task, "condition": ep.condition, "method": ep.method, "seed": ep.seed, **entry,
                     "mean_v_total": float(ep.v_total.mean()) if ep.v_total.size else math.nan})
     return out
