@@ -2,6 +2,8 @@
 
 * :mod:`~dvac.bench.data.collection`: DART-noised scripted-expert rollouts, expert statistics and
   :func:`collect`, which writes a dataset directory;
+* :mod:`~dvac.bench.data.episode`: :class:`ExpertEpisode`, the record of one rollout;
+* :mod:`~dvac.bench.data.recovery`: which attempts a collection perturbs, for ``meta.json``;
 * :mod:`~dvac.bench.data.storage`: the :class:`Dataset` arrays, the Parquet + ``meta.json``
   format (SHA-256 checked, written atomically), :func:`load_dataset` and
   :func:`concatenate_datasets`.
@@ -11,12 +13,12 @@ from __future__ import annotations
 
 from dvac.bench.data.collection import (
     DEFAULT_ACTION_NOISE_STD,
-    ExpertEpisode,
     ExpertStatistics,
     collect,
     expert_statistics,
     rollout_expert,
 )
+from dvac.bench.data.episode import ExpertEpisode
 from dvac.bench.data.storage import (
     DATA_FILE,
     DATASET_FORMAT,

@@ -45,13 +45,14 @@ from typing import Any
 import numpy as np
 
 from dvac._validate import require_bool, require_float, require_int
+from dvac.bench.data.episode import ExpertEpisode
 from dvac.bench.data.recovery import RecoveryLog
 from dvac.bench.data.storage import (
     DATASET_FORMAT,
-    _episodes_to_table,
-    _holds_anything,
-    _reuse,
-    _write_dataset_atomically,
+    episodes_to_table,
+    holds_anything,
+    reuse_dataset,
+    write_dataset_atomically,
 )
 from dvac.bench.envs import (
     ACTION_DIM,
@@ -79,23 +80,6 @@ expert's success with this noise: peg-insert-side 0.86 (0.88 without noise), doo
 push 0.99, and 1.00 on pick-place, button-press-topdown, drawer-open, reach, assembly and
 hammer; 0.2 drops assembly to 0.86 and pick-place to 0.95."""
 _DART_STREAM = 0xDA27  # mixed into the layout seed for the noise RNG
-
-
-@dataclass(frozen=True)
-class ExpertEpisode:
-    """One scripted-expert rollout (arrays are per frame, ``T`` frames)."""
-
-    layout_seed: int
-    success: bool
-    first_success_step: int | None
-    perturbed: bool  # the ``perturbed`` condition displaced something in this episode
-    observations: np.ndarray  # (T, 39) float32
-    actions: np.ndarray  # (T, 4) float32, clean expert labels
-    executed_actions: np.ndarray  # (T, 4) float32
-    rewards: np.ndarray  # (T,) float32
-    successes: np.ndarray  # (T,) bool
-    operating_raw: np.ndarray  # (T,) bool
-    perturbations: tuple = ()  # PerturbationRecord of every displacement applied, in step order
 
 
 @dataclass(frozen=True)
@@ -320,8 +304,8 @@ def collect(
     }  # what determines the contents (max_attempts only decides whether collect gives up)
     if perturb_fraction > 0:  # absent at 0, so older datasets keep matching their request
         request["perturb_fraction"] = perturb_fraction
-    if _holds_anything(out_dir) and not overwrite:
-        return _reuse(out_dir, request)
+    if holds_anything(out_dir) and not overwrite:
+        return reuse_dataset(out_dir, request)
 
     started = time.perf_counter()
     env = make_env(config, seed=int(seed))
@@ -370,7 +354,7 @@ def collect(
             f"(needed {num_episodes}); raise max_attempts or lower action_noise_std "
             f"(={action_noise_std})"
         )
-    table = _episodes_to_table(task, kept, control_dt)
+    table = episodes_to_table(task, kept, control_dt)
     meta = {
         "format": DATASET_FORMAT,
         "storage": "Parquet via pyarrow (the storage format of LeRobot datasets), one row per frame",
@@ -410,7 +394,7 @@ def collect(
     }
     if perturbed_config is not None:
         meta["perturbation"] = recovery.to_meta(perturb_fraction, perturbed_config)
-    _write_dataset_atomically(out_dir, table, meta, overwrite=overwrite)
+    write_dataset_atomically(out_dir, table, meta, overwrite=overwrite)
     return out_dir
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-if TYPE_CHECKING:  # only for the annotations (collection imports this module)
-    from dvac.bench.data.collection import ExpertEpisode
+if TYPE_CHECKING:  # only for the annotations
+    from dvac.bench.data.episode import ExpertEpisode
     from dvac.bench.envs import EnvConfig
 
 __all__ = ["RecoveryLog"]

@@ -38,15 +38,12 @@ import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dvac.bench.data.episode import ExpertEpisode
 from dvac.bench.envs import ACTION_DIM, OBSERVATION_DIM
 from dvac.bench.phases import smooth_phase_labels
-
-if TYPE_CHECKING:  # only for the annotation (collection imports this module)
-    from dvac.bench.data.collection import ExpertEpisode
 
 __all__ = [
     "DATASET_FORMAT",
@@ -54,7 +51,11 @@ __all__ = [
     "META_FILE",
     "Dataset",
     "concatenate_datasets",
+    "episodes_to_table",
+    "holds_anything",
     "load_dataset",
+    "reuse_dataset",
+    "write_dataset_atomically",
 ]
 
 DATASET_FORMAT = "dvac-demonstrations/1"
@@ -259,7 +260,7 @@ def concatenate_datasets(datasets: Sequence[Dataset]) -> Dataset:
 # -- storage helpers ----------------------------------------------------------------------------
 
 
-def _episodes_to_table(task: str, episodes: Sequence[ExpertEpisode], control_dt: float):
+def episodes_to_table(task: str, episodes: Sequence[ExpertEpisode], control_dt: float):
     """The Parquet table (columns in the module docstring) of one task's kept episodes."""
     import pyarrow as pa
 
@@ -310,7 +311,7 @@ def _fixed_size_column(table, name: str, width: int, data_path: Path) -> np.ndar
     return values.reshape(len(column), width).copy()
 
 
-def _write_dataset_atomically(out_dir: Path, table, meta: dict, *, overwrite: bool) -> None:
+def write_dataset_atomically(out_dir: Path, table, meta: dict, *, overwrite: bool) -> None:
     """Write into a temporary sibling directory, then rename it to ``out_dir``."""
     import pyarrow.parquet as pq
 
@@ -339,11 +340,12 @@ def _write_dataset_atomically(out_dir: Path, table, meta: dict, *, overwrite: bo
         raise
 
 
-def _holds_anything(path: Path) -> bool:
+def holds_anything(path: Path) -> bool:
+    """Whether ``path`` exists as a file or a non-empty directory (so writing there would replace something)."""
     return path.exists() and (not path.is_dir() or any(path.iterdir()))
 
 
-def _reuse(out_dir: Path, request: dict) -> Path:
+def reuse_dataset(out_dir: Path, request: dict) -> Path:
     """Return ``out_dir`` if it holds the finished dataset that ``request`` asks for."""
     try:
         dataset = load_dataset(out_dir)
