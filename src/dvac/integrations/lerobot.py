@@ -285,12 +285,3 @@ class LeRobotChunkPolicy:
         if actions.dtype in (torch.bfloat16, torch.float16):
             output = ChunkOutput(actions=actions.float(), variance=output.variance, nfe=output.nfe)
         return output
-
-
-def __getattr__(name: str) -> Any:
-    """``DVACLeRobotPolicy`` lives in :mod:`dvac.integrations.lerobot_policy` (it imports torch at import)."""
-    if name == "DVACLeRobotPolicy":
-        from .lerobot_policy import DVACLeRobotPolicy
-
-        return DVACLeRobotPolicy
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
