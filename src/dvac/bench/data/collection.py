@@ -28,9 +28,6 @@ noise of attempt i has its own RNG, seeded from ``(s + i, DART stream)``.
 
 The result is stored by :mod:`dvac.bench.data.storage` (Parquet + ``meta.json``, written
 atomically); a finished dataset is reused unless ``overwrite=True``.
-
-Length (~420 lines): the expert rollout, DART noise and the recovery-demonstration bookkeeping share one
-attempt loop (data/recovery.py already holds the counting).
 """
 
 from __future__ import annotations
@@ -270,6 +267,51 @@ def collect(
         RuntimeError: fewer than ``num_episodes`` successes within ``max_attempts`` attempts.
     """
     task = resolve_task(task)
+    max_attempts = _checked_attempt_budget(num_episodes, seed, action_noise_std, steps_after_success, max_attempts)
+    overwrite = require_bool("overwrite", overwrite)
+    perturb_fraction = require_float("perturb_fraction", perturb_fraction, low=0.0, high=1.0)
+    config, perturbed_config = _collection_configs(task, env_config, perturb_fraction)
+    out_dir = Path(out_dir)
+    request = _collection_request(task, num_episodes, seed, action_noise_std, steps_after_success, config,
+                                  perturb_fraction)
+    if holds_anything(out_dir) and not overwrite:
+        return reuse_dataset(out_dir, request)
+
+    started = time.perf_counter()
+    attempts = _run_attempts(
+        task,
+        config,
+        perturbed_config,
+        num_episodes=int(num_episodes),
+        seed=int(seed),
+        max_attempts=int(max_attempts),
+        action_noise_std=action_noise_std,
+        steps_after_success=steps_after_success,
+        perturb_fraction=perturb_fraction,
+        progress=progress,
+    )
+    kept, dropped = attempts.kept, attempts.dropped
+    if len(kept) < num_episodes:
+        raise RuntimeError(
+            f"the {task} expert succeeded on only {len(kept)} of {len(kept) + len(dropped)} layouts "
+            f"(needed {num_episodes}); raise max_attempts or lower action_noise_std "
+            f"(={action_noise_std})"
+        )
+    table = episodes_to_table(task, kept, attempts.control_dt)
+    meta = _dataset_meta(task, request, int(max_attempts), attempts, table.num_rows, action_noise_std, started)
+    if perturbed_config is not None:
+        meta["perturbation"] = attempts.recovery.to_meta(perturb_fraction, perturbed_config)
+    write_dataset_atomically(out_dir, table, meta, overwrite=overwrite)
+    return out_dir
+
+
+def _checked_attempt_budget(
+    num_episodes: int, seed: int, action_noise_std: float, steps_after_success: int, max_attempts: int | None
+) -> int:
+    """:func:`collect`'s counts checked; returns ``max_attempts`` (default ``3 * num_episodes + 10``).
+
+    Raises ValueError when the attempts' layout seeds would reach the evaluation range.
+    """
     require_int("num_episodes", num_episodes, low=1)
     require_int("seed", seed, low=0)
     require_float("action_noise_std", action_noise_std, low=0.0)
@@ -282,18 +324,35 @@ def collect(
             f"seed={seed} with max_attempts={max_attempts} would use layout seeds >= "
             f"EVAL_SEED_BASE={EVAL_SEED_BASE}, which are reserved for evaluation"
         )
-    overwrite = require_bool("overwrite", overwrite)
-    perturb_fraction = require_float("perturb_fraction", perturb_fraction, low=0.0, high=1.0)
+    return max_attempts
+
+
+def _collection_configs(
+    task: str, env_config: EnvConfig | None, perturb_fraction: float
+) -> tuple[EnvConfig, EnvConfig | None]:
+    """``(config of the clean attempts, config of the perturbed ones or None)``; neither ends on success."""
     config = replace(_env_config_for(task, env_config), terminate_on_success=False)
-    perturbed_config = None
-    if perturb_fraction > 0:
-        if config.condition != "clean":
-            raise ValueError(
-                f"perturb_fraction={perturb_fraction} needs a clean env_config (its perturbed "
-                f"attempts use the perturbed condition), got condition={config.condition!r}"
-            )
-        perturbed_config = replace(config, condition="perturbed")
-    out_dir = Path(out_dir)
+    if perturb_fraction <= 0:
+        return config, None
+    if config.condition != "clean":
+        raise ValueError(
+            f"perturb_fraction={perturb_fraction} needs a clean env_config (its perturbed "
+            f"attempts use the perturbed condition), got condition={config.condition!r}"
+        )
+    return config, replace(config, condition="perturbed")
+
+
+def _collection_request(
+    task: str,
+    num_episodes: int,
+    seed: int,
+    action_noise_std: float,
+    steps_after_success: int,
+    config: EnvConfig,
+    perturb_fraction: float,
+) -> dict[str, Any]:
+    """``meta.json``'s ``request``: what determines the contents (max_attempts only decides whether collect
+    gives up), so that a reused dataset is the one asked for."""
     request = {
         "task": task,
         "num_episodes": int(num_episodes),
@@ -301,15 +360,38 @@ def collect(
         "action_noise_std": float(action_noise_std),
         "steps_after_success": int(steps_after_success),
         "env_config": config.to_dict(),
-    }  # what determines the contents (max_attempts only decides whether collect gives up)
+    }
     if perturb_fraction > 0:  # absent at 0, so older datasets keep matching their request
         request["perturb_fraction"] = perturb_fraction
-    if holds_anything(out_dir) and not overwrite:
-        return reuse_dataset(out_dir, request)
+    return request
 
-    started = time.perf_counter()
-    env = make_env(config, seed=int(seed))
-    perturbed_env = None if perturbed_config is None else make_env(perturbed_config, seed=int(seed))
+
+@dataclass(frozen=True)
+class _Attempts:
+    """What the attempt loop of :func:`collect` produced."""
+
+    kept: list[ExpertEpisode]
+    dropped: list[int]  # layout seeds of the failed attempts, in order
+    recovery: RecoveryLog
+    control_dt: float
+
+
+def _run_attempts(
+    task: str,
+    config: EnvConfig,
+    perturbed_config: EnvConfig | None,
+    *,
+    num_episodes: int,
+    seed: int,
+    max_attempts: int,
+    action_noise_std: float,
+    steps_after_success: int,
+    perturb_fraction: float,
+    progress: bool,
+) -> _Attempts:
+    """Roll out attempts ``seed, seed + 1, ...`` until ``num_episodes`` succeed or ``max_attempts`` are spent."""
+    env = make_env(config, seed=seed)
+    perturbed_env = None if perturbed_config is None else make_env(perturbed_config, seed=seed)
     expert = expert_policy(task)
     kept: list[ExpertEpisode] = []
     dropped: list[int] = []
@@ -318,9 +400,9 @@ def collect(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=int(num_episodes), desc=f"collect {task}", unit="demo")
+        bar = tqdm(total=num_episodes, desc=f"collect {task}", unit="demo")
     try:
-        for attempt in range(int(max_attempts)):
+        for attempt in range(max_attempts):
             if len(kept) == num_episodes:
                 break
             perturb = perturbed_env is not None and recovery.perturb_next(
@@ -329,7 +411,7 @@ def collect(
             episode = rollout_expert(
                 perturbed_env if perturb else env,
                 expert,
-                int(seed) + attempt,
+                seed + attempt,
                 action_noise_std=action_noise_std,
                 steps_after_success=steps_after_success,
             )
@@ -348,29 +430,36 @@ def collect(
             perturbed_env.close()
         if bar is not None:
             bar.close()
-    if len(kept) < num_episodes:
-        raise RuntimeError(
-            f"the {task} expert succeeded on only {len(kept)} of {len(kept) + len(dropped)} layouts "
-            f"(needed {num_episodes}); raise max_attempts or lower action_noise_std "
-            f"(={action_noise_std})"
-        )
-    table = episodes_to_table(task, kept, control_dt)
-    meta = {
+    return _Attempts(kept, dropped, recovery, control_dt)
+
+
+def _dataset_meta(
+    task: str,
+    request: dict[str, Any],
+    max_attempts: int,
+    attempts: _Attempts,
+    frames: int,
+    action_noise_std: float,
+    started: float,
+) -> dict[str, Any]:
+    """``meta.json`` of a finished collection, less its checksum and perturbation sections."""
+    kept = attempts.kept
+    return {
         "format": DATASET_FORMAT,
         "storage": "Parquet via pyarrow (the storage format of LeRobot datasets), one row per frame",
         "tasks": [task],
         "request": request,
-        "max_attempts": int(max_attempts),
+        "max_attempts": max_attempts,
         "seed_scheme": (
             f"attempt i uses layout seed seed + i; training seeds are < {EVAL_SEED_BASE}, "
             f"evaluation seeds start at {EVAL_SEED_BASE} (dvac.bench.envs.evaluation_seeds)"
         ),
-        "seeds": {"kept": [e.layout_seed for e in kept], "dropped": dropped},
+        "seeds": {"kept": [e.layout_seed for e in kept], "dropped": attempts.dropped},
         "counts": {
             "episodes_kept": len(kept),
-            "episodes_dropped": len(dropped),
-            "attempts": len(kept) + len(dropped),
-            "frames": table.num_rows,
+            "episodes_dropped": len(attempts.dropped),
+            "attempts": len(kept) + len(attempts.dropped),
+            "frames": frames,
         },
         "episode_lengths": [int(e.actions.shape[0]) for e in kept],
         "first_success_steps": [int(e.first_success_step) for e in kept],
@@ -383,7 +472,7 @@ def collect(
             "frame's 18 entries, goal xyz; unbounded",
         },
         "action_space": {"shape": [ACTION_DIM], "dtype": "float32", "low": -1.0, "high": 1.0},
-        "control_dt_s": control_dt,
+        "control_dt_s": attempts.control_dt,
         "noise": {
             "kind": "DART: executed = clip(expert + N(0, std^2), -1, 1); recorded label = expert",
             "action_noise_std": float(action_noise_std),
@@ -392,10 +481,6 @@ def collect(
         "versions": package_versions(("metaworld", "mujoco", "numpy", "pyarrow", "gymnasium", "dvac")),
         "collection_time_s": round(time.perf_counter() - started, 3),
     }
-    if perturbed_config is not None:
-        meta["perturbation"] = recovery.to_meta(perturb_fraction, perturbed_config)
-    write_dataset_atomically(out_dir, table, meta, overwrite=overwrite)
-    return out_dir
 
 
 def _env_config_for(task: str, env_config: EnvConfig | None) -> EnvConfig:
