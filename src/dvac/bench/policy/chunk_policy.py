@@ -142,28 +142,39 @@ class FlowChunkPolicy:
             normalized action space, float64 holding exactly the float32 values (so a JSON trace
             replays bit for bit); estimates (B, L, H, A) float32 normalized, or None; nfe = M.
         """
-        config = self.model.config
         if isinstance(obs, Mapping):
-            if "observation" not in obs:
-                raise ValueError(f"obs dict must have an 'observation' key, got {sorted(obs)}")
-            prev_obs = obs.get("prev_observation") if prev_obs is None else prev_obs
-            noise = obs.get("noise") if noise is None else noise
-            task_index = obs.get("task_index") if task_index is None else task_index
-            obs = obs["observation"]
+            obs, prev_obs, task_index, noise = _unpack_observation_dict(obs, prev_obs, task_index, noise)
+        config = self.model.config
         obs_array = np.asarray(obs, dtype=np.float32)
         if obs_array.ndim != 2 or obs_array.shape[1] != config.obs_dim:
             raise ValueError(f"obs must have shape (B, {config.obs_dim}), got {obs_array.shape}")
         batch = obs_array.shape[0]
         if self.batch_block is not None and (batch != self.batch_block or _num_samples(num_samples, noise) > 1):
             return self._in_blocks(obs_array, prev_obs, task_index, noise, num_samples)
-        obs_tensor = torch.from_numpy(np.ascontiguousarray(obs_array))
+        obs_tensor, prev_tensor, task_tensor = self._conditioning(obs_array, prev_obs, task_index)
+        with torch.inference_mode():
+            obs_features = self.model.encode_observation(obs_tensor, prev_tensor, task_tensor)
+            n_samples = _num_samples(num_samples, noise)
+            noise_tensor = self._noise(noise, batch, n_samples)
+            if n_samples > 1:
+                obs_features = obs_features.repeat_interleave(n_samples, dim=0)
+            flat = self._sample(noise_tensor, obs_features)
+        return flat if n_samples == 1 else _as_samples(flat, batch, n_samples)
+
+    def _conditioning(
+        self, obs: np.ndarray, prev_obs: Any, task_index: Any
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """The network's inputs for (B, O) observations: observation (B, O), previous one (B, O) or None,
+        task ids (B,) int64 or None; raises ValueError when the model needs an input the call lacks."""
+        config = self.model.config
+        obs_tensor = torch.from_numpy(np.ascontiguousarray(obs))
         prev_tensor = None
         if config.use_prev_obs:
             if prev_obs is None:
                 raise ValueError(
                     "prev_obs is required: the policy was built with use_prev_obs=True"
                 )
-            prev_tensor = _as_float_tensor("prev_obs", prev_obs, obs_array.shape)
+            prev_tensor = _as_float_tensor("prev_obs", prev_obs, obs.shape)
         task_tensor = None
         if config.num_tasks > 1:
             task_index = self.task_index if task_index is None else task_index
@@ -172,48 +183,39 @@ class FlowChunkPolicy:
                     "task_index is required: the policy is multi-task "
                     f"(num_tasks={config.num_tasks}) and no default task_index was set"
                 )
-            task_array = np.broadcast_to(np.asarray(task_index, dtype=np.int64), (batch,))
+            task_array = np.broadcast_to(np.asarray(task_index, dtype=np.int64), (obs.shape[0],))
             task_tensor = torch.from_numpy(task_array.copy())
+        return obs_tensor, prev_tensor, task_tensor
 
-        with torch.inference_mode():
-            obs_features = self.model.encode_observation(obs_tensor, prev_tensor, task_tensor)
-            n_samples = _num_samples(num_samples, noise)
-            if noise is None:
-                noise_tensor = torch.randn(
-                    (batch * n_samples, config.chunk_size, config.action_dim), generator=self._generator
-                )
-            else:
-                shape = (batch, config.chunk_size, config.action_dim)
-                if n_samples > 1 or np.ndim(noise) == 4:
-                    shape = (batch, n_samples, *shape[1:])
-                noise_tensor = _as_float_tensor("noise", noise, shape).reshape(-1, *shape[-2:])
-            if n_samples > 1:
-                obs_features = obs_features.repeat_interleave(n_samples, dim=0)
-
-            def velocity_fn(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-                return self.model.velocity(x, t, obs_features)
-
-            result = dvac.sample(velocity_fn, noise_tensor, self.num_steps, tail=self.tail)
-            actions = self.model.unnormalize_actions(torch.as_tensor(result.actions))
-            variance = np.asarray(to_numpy(result.variance), dtype=np.float64)
-            estimates = (
-                np.asarray(to_numpy(result.estimates), dtype=np.float32)
-                if self.return_estimates
-                else None
+    def _noise(self, noise: Any, batch: int, n_samples: int) -> torch.Tensor:
+        """The initial noise (B * S, H, A), row ``b * S + j`` = sample j of row b: the caller's (B, H, A) or
+        (B, S, H, A) ``noise``, or, when it is None, drawn from the policy's generator."""
+        config = self.model.config
+        if noise is None:
+            return torch.randn(
+                (batch * n_samples, config.chunk_size, config.action_dim), generator=self._generator
             )
-        actions = actions.numpy().astype(np.float32, copy=False)
-        if n_samples == 1:
-            return dvac.ChunkOutput(actions=actions, variance=variance, estimates=estimates, nfe=int(result.nfe))
-        samples = actions.reshape(batch, n_samples, *actions.shape[1:])
-        sample_variances = variance.reshape(batch, n_samples, -1)
-        return dvac.ChunkOutput(
-            actions=samples[:, 0],
-            variance=sample_variances[:, 0],
-            estimates=None if estimates is None else estimates.reshape(batch, n_samples, *estimates.shape[1:])[:, 0],
-            nfe=int(result.nfe) * n_samples,
-            samples=samples,
-            sample_variances=sample_variances,
+        shape = (batch, config.chunk_size, config.action_dim)
+        if n_samples > 1 or np.ndim(noise) == 4:
+            shape = (batch, n_samples, *shape[1:])
+        return _as_float_tensor("noise", noise, shape).reshape(-1, *shape[-2:])
+
+    def _sample(self, noise: torch.Tensor, obs_features: torch.Tensor) -> dvac.ChunkOutput:
+        """One single-sample output per noise row (N, H, A), conditioned on the matching row of ``obs_features``."""
+
+        def velocity_fn(x: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+            return self.model.velocity(x, t, obs_features)
+
+        result = dvac.sample(velocity_fn, noise, self.num_steps, tail=self.tail)
+        actions = self.model.unnormalize_actions(torch.as_tensor(result.actions))
+        variance = np.asarray(to_numpy(result.variance), dtype=np.float64)
+        estimates = (
+            np.asarray(to_numpy(result.estimates), dtype=np.float32)
+            if self.return_estimates
+            else None
         )
+        actions = actions.numpy().astype(np.float32, copy=False)
+        return dvac.ChunkOutput(actions=actions, variance=variance, estimates=estimates, nfe=int(result.nfe))
 
     def _in_blocks(
         self, obs: np.ndarray, prev_obs: Any, task_index: Any, noise: Any, num_samples: int | None
@@ -255,6 +257,18 @@ class FlowChunkPolicy:
                                      noise=pad(noise), num_samples=num_samples)
             parts.append((rows.stop - rows.start, out))
         return _concatenate_outputs(parts, block)
+
+
+def _unpack_observation_dict(
+    obs: Mapping[str, Any], prev_obs: Any, task_index: Any, noise: Any
+) -> tuple[Any, Any, Any, Any]:
+    """``(observation, prev_obs, task_index, noise)`` from a dict observation; given arguments take precedence."""
+    if "observation" not in obs:
+        raise ValueError(f"obs dict must have an 'observation' key, got {sorted(obs)}")
+    prev_obs = obs.get("prev_observation") if prev_obs is None else prev_obs
+    noise = obs.get("noise") if noise is None else noise
+    task_index = obs.get("task_index") if task_index is None else task_index
+    return obs["observation"], prev_obs, task_index, noise
 
 
 def _num_samples(num_samples: int | None, noise: Any) -> int:
