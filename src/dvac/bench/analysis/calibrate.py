@@ -137,70 +137,112 @@ def calibrate(
     if (target_exec_len is None) == (target_replans is None):
         raise ValueError("give exactly one of target_exec_len and target_replans, got "
                          f"target_exec_len={target_exec_len!r}, target_replans={target_replans!r}")
+    episodes = _calibration_episodes(run, methods)
+    target_name, target = _checked_target(target_exec_len, target_replans, max(ep.chunk_size for ep in episodes))
+    fields = dict(_base_fields(episodes) if base is None else base)
+    unknown = sorted(set(fields) - {"tail", "window", "n_min", "n_max"})
+    if unknown:
+        raise ValueError(f"base may set tail, window, n_min and n_max only, got {unknown}")
+    search = _Search(episodes, mode, fields, target_name)
+    goal = target if target_name == "exec_len" else -target
+    grid = search.grid()
+    curve = [search.evaluate(v) for v in grid]
+    lo_x, hi_x = search.bracket(grid, [search.score(p) for p in curve], goal)
+    value, chosen = search.shortest_closest(lo_x, hi_x, goal)
+    return Calibration(
+        mode=mode, target=target_name, target_value=target, config=DVACConfig(**search.settings(value).to_dict()),
+        chosen=chosen,
+        curve=tuple(sorted([p for p in curve if p.value != chosen.value] + [chosen], key=lambda p: p.value)),
+        reachable=_reachable(curve, target_name), episodes=len(episodes),
+        calls=int(sum(ep.n_exec.size for ep in episodes)), methods=tuple(unique(ep.method for ep in episodes)),
+    )
+
+
+def _calibration_episodes(run: Run | Sequence[Episode], methods: Sequence[str] | None) -> tuple[Episode, ...]:
+    """The episodes to calibrate on: those of ``methods`` (see :func:`calibrate`) with a recorded call."""
     episodes = tuple(select_episodes(run, methods) if isinstance(run, Run) else run)
     episodes = tuple(ep for ep in episodes if ep.n_exec.size)
     if not episodes:
         where = f" at {str(run.run_dir)!r}" if isinstance(run, Run) else ""
         raise ValueError(f"nothing to calibrate on: the traces{where} hold no episode with a recorded policy call")
-    horizon = max(ep.chunk_size for ep in episodes)
+    return episodes
+
+
+def _checked_target(target_exec_len: float | None, target_replans: float | None, horizon: int) -> tuple[str, float]:
+    """``("exec_len" | "replans", target)`` from the one target given, checked against the chunk size H."""
     target_name = "exec_len" if target_exec_len is not None else "replans"
     target = float(target_exec_len if target_exec_len is not None else target_replans)
     if not math.isfinite(target) or target <= 0 or (target_name == "exec_len" and not 1 <= target <= horizon):
         bound = f"1 <= target_exec_len <= H={horizon}" if target_name == "exec_len" else "target_replans > 0"
         raise ValueError(f"the target must be a finite number with {bound}, got target_{target_name}={target!r}")
-    fields = dict(_base_fields(episodes) if base is None else base)
-    unknown = sorted(set(fields) - {"tail", "window", "n_min", "n_max"})
-    if unknown:
-        raise ValueError(f"base may set tail, window, n_min and n_max only, got {unknown}")
+    return target_name, target
 
-    def settings(value: float) -> ReplaySettings:
-        if mode == "alpha":
-            return ReplaySettings(alpha=float(value), tau=None, **fields)
-        return ReplaySettings(alpha=None, tau=float(value), **fields)
 
-    def score(point: CalibrationPoint) -> float:  # non-decreasing in the setting's value
-        return point.mean_n_exec if target_name == "exec_len" else -point.replans_per_episode
+@dataclass(frozen=True)
+class _Search:
+    """One calibration's search space: the replayed episodes, the mode, the fixed DVAC fields, the target kind.
 
-    goal = target if target_name == "exec_len" else -target
-    if mode == "alpha":
-        to_x, from_x, grid = (lambda v: v), (lambda x: x), list(ALPHA_CURVE)
-    else:
-        low, high = _tau_range(episodes)
-        to_x, from_x = math.log, math.exp
-        grid = [math.exp(x) for x in np.linspace(math.log(low), math.log(high), CURVE_POINTS)]
-    curve = [_evaluate(episodes, settings(v)) for v in grid]
-    scores = [score(p) for p in curve]
-    # Bisection between the last grid point below the goal and the next one (scores are monotone).
-    below = [i for i, s in enumerate(scores) if s < goal]
-    if not below:
-        lo_x = hi_x = to_x(grid[0])
-    elif below[-1] == len(grid) - 1:
-        lo_x = hi_x = to_x(grid[-1])
-    else:
-        lo_x, hi_x = to_x(grid[below[-1]]), to_x(grid[below[-1] + 1])
+    The search runs on a coordinate x: alpha itself in mode "alpha", log(tau) in mode "tau".
+    """
+
+    episodes: tuple[Episode, ...]
+    mode: str
+    fields: dict[str, Any]
+    target_name: str
+
+    def settings(self, value: float) -> ReplaySettings:
+        if self.mode == "alpha":
+            return ReplaySettings(alpha=float(value), tau=None, **self.fields)
+        return ReplaySettings(alpha=None, tau=float(value), **self.fields)
+
+    def evaluate(self, value: float) -> CalibrationPoint:
+        return _evaluate(self.episodes, self.settings(value))
+
+    def score(self, point: CalibrationPoint) -> float:
+        """The quantity matched to the goal, non-decreasing in the setting's value."""
+        return point.mean_n_exec if self.target_name == "exec_len" else -point.replans_per_episode
+
+    def to_x(self, value: float) -> float:
+        return value if self.mode == "alpha" else math.log(value)
+
+    def from_x(self, x: float) -> float:
+        return x if self.mode == "alpha" else math.exp(x)
+
+    def grid(self) -> list[float]:
+        """The curve's settings: :data:`ALPHA_CURVE`, or :data:`CURVE_POINTS` log-spaced taus."""
+        if self.mode == "alpha":
+            return list(ALPHA_CURVE)
+        low, high = _tau_range(self.episodes)
+        return [math.exp(x) for x in np.linspace(math.log(low), math.log(high), CURVE_POINTS)]
+
+    def bracket(self, grid: Sequence[float], scores: Sequence[float], goal: float) -> tuple[float, float]:
+        """``(lo_x, hi_x)``: bisection between the last grid point below the goal and the next one (scores
+        are monotone); both ends at the nearer end of the grid when the goal lies outside it."""
+        below = [i for i, s in enumerate(scores) if s < goal]
+        if not below:
+            return self.to_x(grid[0]), self.to_x(grid[0])
+        if below[-1] == len(grid) - 1:
+            return self.to_x(grid[-1]), self.to_x(grid[-1])
+        lo_x, hi_x = self.to_x(grid[below[-1]]), self.to_x(grid[below[-1] + 1])
         for _ in range(BISECTION_STEPS):
             mid = 0.5 * (lo_x + hi_x)
-            if score(_evaluate(episodes, settings(from_x(mid)))) < goal:
+            if self.score(self.evaluate(self.from_x(mid))) < goal:
                 lo_x = mid
             else:
                 hi_x = mid
-    # Short values near both ends of the final bracket; the closest to the goal wins, the shortest on ties.
-    candidates: dict[float, int] = {}
-    for digits in (2, 3, 4, 6, 9):
-        for x in (lo_x, hi_x):
-            for value in _round(from_x(x), digits):
-                if (mode == "alpha" and value >= 0) or value > 0:
-                    candidates.setdefault(value, digits)
-    points = {c: _evaluate(episodes, settings(c)) for c in sorted(candidates)}
-    value = min(points, key=lambda c: (abs(score(points[c]) - goal), candidates[c], c))
-    chosen = points[value]
-    config = DVACConfig(**settings(value).to_dict())
-    return Calibration(
-        mode=mode, target=target_name, target_value=target, config=config, chosen=chosen,
-        curve=tuple(sorted([p for p in curve if p.value != chosen.value] + [chosen], key=lambda p: p.value)),
-        reachable=_reachable(curve, target_name), episodes=len(episodes),
-        calls=int(sum(ep.n_exec.size for ep in episodes)), methods=tuple(unique(ep.method for ep in episodes)),
-    )
+        return lo_x, hi_x
+
+    def shortest_closest(self, lo_x: float, hi_x: float, goal: float) -> tuple[float, CalibrationPoint]:
+        """Short values near both ends of the final bracket; the closest to the goal wins, the shortest on ties."""
+        candidates: dict[float, int] = {}
+        for digits in (2, 3, 4, 6, 9):
+            for x in (lo_x, hi_x):
+                for value in _round(self.from_x(x), digits):
+                    if (self.mode == "alpha" and value >= 0) or value > 0:
+                        candidates.setdefault(value, digits)
+        points = {c: self.evaluate(c) for c in sorted(candidates)}
+        value = min(points, key=lambda c: (abs(self.score(points[c]) - goal), candidates[c], c))
+        return value, points[value]
 
 
 def _reachable(curve: Sequence[CalibrationPoint], target: str) -> tuple[float, float]:
