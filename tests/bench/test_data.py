@@ -32,6 +32,16 @@ def button_dir(tmp_path_factory):
     return out
 
 
+def _expert_rollout(task, seed, *, env_config, action_noise_std=0.0):
+    """The scripted expert on layout ``seed`` alone, up to its first success (a check independent of collect's loop)."""
+    env = make_env(env_config, seed=seed)
+    try:
+        return D.rollout_expert(env, expert_policy(task), seed, action_noise_std=action_noise_std,
+                                steps_after_success=None)
+    finally:
+        env.close()
+
+
 def _files(directory):
     return sorted(p.name for p in directory.iterdir())
 
@@ -163,8 +173,8 @@ def test_failed_demonstrations_are_dropped_and_counted(tmp_path):
     assert len(kept) == 3 and len(dropped) == meta["counts"]["episodes_dropped"] >= 1
     assert sorted(kept + dropped) == list(range(meta["counts"]["attempts"]))
     # Every dropped layout really fails within the limit, every kept one succeeds.
-    stats = D.expert_statistics("reach", meta["counts"]["attempts"], 0, env_config=config)
-    assert stats.successes == 3
+    outcomes = [_expert_rollout("reach", seed, env_config=config) for seed in range(meta["counts"]["attempts"])]
+    assert [e.layout_seed for e in outcomes if e.success] == kept
     dataset = D.load_dataset(out)
     assert np.all(np.diff(dataset.frame_index) != 0)
     assert meta["request"]["env_config"]["max_episode_steps"] == 45
@@ -263,8 +273,8 @@ def test_failed_recoveries_are_dropped_and_counted(tmp_path):
     # Each dropped seed really fails under the perturbed condition with the same noise.
     perturbed = EnvConfig("pick-place", condition="perturbed", perturbation_step_range=(15, 30))
     for seed in section["dropped_seeds"]:
-        stats = D.expert_statistics("pick-place", 1, seed, action_noise_std=0.1, env_config=perturbed)
-        assert stats.successes == 0 and stats.perturbed_episodes == 1
+        episode = _expert_rollout("pick-place", seed, action_noise_std=0.1, env_config=perturbed)
+        assert not episode.success and episode.perturbed
 
 
 def test_perturb_fraction_zero_changes_nothing(reach_dir, tmp_path):
@@ -432,23 +442,3 @@ def test_dataset_validates_its_arrays():
         make(task_index=np.array([0, 0, 1, 1]))
     with pytest.raises(ValueError, match="single task"):
         make(task_index=np.array([0, 1, 1, 1]), tasks=("a", "b"))
-
-
-def test_expert_statistics_counts_successes_and_steps():
-    stats = D.expert_statistics("reach", 3, 0, env_config=EnvConfig("reach", max_episode_steps=100))
-    assert stats.episodes == 3 and stats.seeds == (0, 1, 2)
-    assert len(stats.steps_to_success) == stats.successes
-    summary = stats.to_dict()
-    assert summary["success_rate"] == stats.successes / 3
-    # Cross-check against plain rollouts.
-    expert = expert_policy("reach")
-    env = make_env(EnvConfig("reach", max_episode_steps=100), seed=0)
-    steps = []
-    for seed in range(3):
-        obs, _ = env.reset(seed=seed)
-        for t in range(100):
-            obs, _, terminated, truncated, info = env.step(expert(obs))
-            if info["success"]:
-                steps.append(t + 1)
-                break
-    assert tuple(steps) == stats.steps_to_success

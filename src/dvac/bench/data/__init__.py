@@ -1,7 +1,6 @@
 """Scripted-expert demonstrations for the benchmark, stored as Parquet; re-exports the public API.
 
-* :mod:`~dvac.bench.data.collection`: DART-noised scripted-expert rollouts, expert statistics and
-  :func:`collect`, which writes a dataset directory;
+* :mod:`~dvac.bench.data.collection`: DART-noised scripted-expert rollouts and :func:`collect`, which writes a dataset directory;
 * :mod:`~dvac.bench.data.episode`: :class:`ExpertEpisode`, the record of one rollout;
 * :mod:`~dvac.bench.data.recovery`: which attempts a collection perturbs, for ``meta.json``;
 * :mod:`~dvac.bench.data.storage`: the :class:`Dataset` arrays, the Parquet + ``meta.json``
@@ -13,9 +12,7 @@ from __future__ import annotations
 
 from dvac.bench.data.collection import (
     DEFAULT_ACTION_NOISE_STD,
-    ExpertStatistics,
     collect,
-    expert_statistics,
     rollout_expert,
 )
 from dvac.bench.data.episode import ExpertEpisode
@@ -35,10 +32,8 @@ __all__ = [
     "META_FILE",
     "Dataset",
     "ExpertEpisode",
-    "ExpertStatistics",
     "collect",
     "concatenate_datasets",
-    "expert_statistics",
     "load_dataset",
     "rollout_expert",
 ]

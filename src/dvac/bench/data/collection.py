@@ -1,4 +1,4 @@
-"""Scripted-expert demonstrations: rollouts with DART noise, expert statistics, and :func:`collect`.
+"""Scripted-expert demonstrations: rollouts with DART noise and :func:`collect`.
 
 :func:`collect` rolls out MetaWorld's scripted expert (:func:`dvac.bench.envs.expert_policy`)
 with DART-style noise injection (Laskey et al., 2017): at every step the *executed* action is
@@ -32,7 +32,6 @@ atomically); a finished dataset is reused unless ``overwrite=True``.
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from dataclasses import dataclass, replace
@@ -65,9 +64,7 @@ from dvac.records import package_versions
 __all__ = [
     "DEFAULT_ACTION_NOISE_STD",
     "ExpertEpisode",
-    "ExpertStatistics",
     "collect",
-    "expert_statistics",
     "rollout_expert",
 ]
 
@@ -77,50 +74,6 @@ expert's success with this noise: peg-insert-side 0.86 (0.88 without noise), doo
 push 0.99, and 1.00 on pick-place, button-press-topdown, drawer-open, reach, assembly and
 hammer; 0.2 drops assembly to 0.86 and pick-place to 0.95."""
 _DART_STREAM = 0xDA27  # mixed into the layout seed for the noise RNG
-
-
-@dataclass(frozen=True)
-class ExpertStatistics:
-    """Success and speed of the scripted expert on a set of layouts."""
-
-    task: str
-    condition: str
-    action_noise_std: float
-    max_episode_steps: int
-    seeds: tuple[int, ...]
-    successes: int
-    steps_to_success: tuple[int, ...]
-    """Number of steps up to and including the first success, of every successful episode."""
-    perturbed_episodes: int
-    """Episodes in which the ``perturbed`` condition actually displaced something (it waits
-    while the gripper touches the object, so a late window may never fire)."""
-    wall_time_s: float
-
-    @property
-    def episodes(self) -> int:
-        return len(self.seeds)
-
-    @property
-    def success_rate(self) -> float:
-        return self.successes / self.episodes if self.episodes else math.nan
-
-    def to_dict(self) -> dict[str, Any]:
-        steps = np.asarray(self.steps_to_success, dtype=np.float64)
-        return {
-            "task": self.task,
-            "condition": self.condition,
-            "action_noise_std": self.action_noise_std,
-            "max_episode_steps": self.max_episode_steps,
-            "episodes": self.episodes,
-            "successes": self.successes,
-            "success_rate": self.success_rate,
-            "perturbed_episodes": self.perturbed_episodes,
-            "steps_to_success_mean": float(steps.mean()) if steps.size else None,
-            "steps_to_success_median": float(np.median(steps)) if steps.size else None,
-            "steps_to_success_p90": float(np.percentile(steps, 90)) if steps.size else None,
-            "steps_to_success_max": int(steps.max()) if steps.size else None,
-            "wall_time_s": self.wall_time_s,
-        }
 
 
 def rollout_expert(
@@ -172,57 +125,6 @@ def rollout_expert(
         successes=np.asarray(successes, dtype=bool),
         operating_raw=np.asarray(operating, dtype=bool),
         perturbations=env.perturbations,
-    )
-
-
-def expert_statistics(
-    task: str,
-    num_episodes: int,
-    seed: int,
-    *,
-    action_noise_std: float = 0.0,
-    env_config: EnvConfig | None = None,
-) -> ExpertStatistics:
-    """Run the scripted expert on layouts ``seed, seed + 1, ...`` and count successes.
-
-    ``env_config`` (default: ``EnvConfig(task)``) sets the condition and step limit; episodes end
-    at the first success. ``action_noise_std`` adds DART-style noise to the executed actions.
-    """
-    task = resolve_task(task)
-    require_int("num_episodes", num_episodes, low=1)
-    require_int("seed", seed, low=0)
-    require_float("action_noise_std", action_noise_std, low=0.0)
-    config = _env_config_for(task, env_config)
-    env = make_env(config, seed=int(seed))
-    expert = expert_policy(task)
-    seeds = tuple(int(seed) + i for i in range(int(num_episodes)))
-    steps, successes, perturbed = [], 0, 0
-    started = time.perf_counter()
-    try:
-        for layout_seed in seeds:
-            episode = rollout_expert(
-                env,
-                expert,
-                layout_seed,
-                action_noise_std=action_noise_std,
-                steps_after_success=None,
-            )
-            perturbed += int(episode.perturbed)
-            if episode.success:
-                successes += 1
-                steps.append(int(episode.first_success_step) + 1)
-    finally:
-        env.close()
-    return ExpertStatistics(
-        task=task,
-        condition=config.condition,
-        action_noise_std=float(action_noise_std),
-        max_episode_steps=config.max_episode_steps,
-        seeds=seeds,
-        successes=successes,
-        steps_to_success=tuple(steps),
-        perturbed_episodes=perturbed,
-        wall_time_s=time.perf_counter() - started,
     )
 
 
