@@ -12,9 +12,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from dvac.bench import data as D
-from dvac.bench.data.storage import _sha256_file
 from dvac.bench.envs import EVAL_SEED_BASE, EnvConfig, expert_policy, make_env
 from dvac.bench.phases import smooth_phase_labels
+from dvac.records import file_sha256
 
 
 @pytest.fixture(scope="module")
@@ -280,7 +280,7 @@ def test_failed_recoveries_are_dropped_and_counted(tmp_path):
 def test_perturb_fraction_zero_changes_nothing(reach_dir, tmp_path):
     """The default: same data file, same metadata (no perturbation fields), so old datasets still match."""
     again = D.collect("reach", 3, seed=10, out_dir=tmp_path / "zero", action_noise_std=0.1, perturb_fraction=0.0)
-    assert _sha256_file(again / "data.parquet") == _sha256_file(reach_dir / "data.parquet")
+    assert file_sha256(again / "data.parquet") == file_sha256(reach_dir / "data.parquet")
     meta, old = (json.loads((d / "meta.json").read_text()) for d in (again, reach_dir))
     assert "perturbation" not in meta and "perturb_fraction" not in meta["request"]
     assert set(meta["request"]) == {"task", "num_episodes", "seed", "action_noise_std", "steps_after_success",
@@ -380,7 +380,7 @@ def test_garbage_parquet_with_a_matching_checksum_is_detected(broken):
     path = broken / "data.parquet"
     path.write_bytes(b"not parquet at all")
     meta = json.loads((broken / "meta.json").read_text())
-    meta["checksum"]["sha256"] = _sha256_file(path)
+    meta["checksum"]["sha256"] = file_sha256(path)
     (broken / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="not a readable Parquet file"):
         D.load_dataset(broken)

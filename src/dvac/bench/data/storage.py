@@ -30,7 +30,6 @@ that is renamed into place at the end, so an interrupted collection leaves nothi
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -44,6 +43,7 @@ import numpy as np
 from dvac.bench.data.episode import ExpertEpisode
 from dvac.bench.envs import ACTION_DIM, OBSERVATION_DIM
 from dvac.bench.phases import smooth_phase_labels
+from dvac.records import file_sha256
 
 __all__ = [
     "DATASET_FORMAT",
@@ -183,7 +183,7 @@ def load_dataset(path: str | os.PathLike | Sequence[str | os.PathLike]) -> Datas
         tasks = tuple(meta["tasks"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{meta_path} lacks a required field: {exc!r}") from exc
-    actual_sha = _sha256_file(data_path)
+    actual_sha = file_sha256(data_path)
     if actual_sha != expected_sha:
         raise ValueError(
             f"{data_path}: SHA-256 {actual_sha[:16]}... does not match meta.json's "
@@ -320,7 +320,7 @@ def write_dataset_atomically(out_dir: Path, table, meta: dict, *, overwrite: boo
     tmp.mkdir()
     try:
         pq.write_table(table, tmp / DATA_FILE)
-        meta = {**meta, "checksum": {"sha256": _sha256_file(tmp / DATA_FILE), "file": DATA_FILE}}
+        meta = {**meta, "checksum": {"sha256": file_sha256(tmp / DATA_FILE), "file": DATA_FILE}}
         meta_tmp = tmp / f"{META_FILE}.tmp"
         meta_tmp.write_text(json.dumps(meta, indent=2) + "\n")
         os.replace(meta_tmp, tmp / META_FILE)
@@ -364,11 +364,3 @@ def reuse_dataset(out_dir: Path, request: dict) -> Path:
             "pass overwrite=True or choose another out_dir"
         )
     return out_dir
-
-
-def _sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
