@@ -13,7 +13,7 @@ import pytest
 import dvac
 from bench.synthetic import write_synthetic_run
 from dvac.bench import analysis as A
-from dvac.bench.analysis.phase_stats import _segments
+from dvac.bench.phases import phase_segments
 from dvac.bench.stats import mcnemar_exact, point_biserial, wilson_interval
 from dvac.records import to_jsonable
 
@@ -481,7 +481,7 @@ def test_latency_and_phase_label_tables(tiny_run: Path) -> None:
     (labels,) = A.phase_label_stats(run)
     assert labels["fraction_operating"] == 0.0 and labels["episodes_without_operating"] == 6
     ep = _episode([1, 0, 1, 1, 0, 1], [0], np.ones((1, H)))
-    assert _segments(ep.operating) == 3
+    assert len(phase_segments(ep.operating)) == 3
 
 
 def test_sweep_and_analyze_write_analysis_json(synthetic_run: Path) -> None:

@@ -10,6 +10,7 @@ import numpy as np
 
 from dvac._validate import require_int
 from dvac.bench.analysis.run import Episode, Run, unique
+from dvac.bench.phases import phase_segments
 from dvac.bench.stats import correlation_degeneracy, neg_log10, point_biserial
 
 __all__ = [
@@ -156,14 +157,6 @@ def _future_curves(episodes: Sequence[Episode], change_radius: int) -> dict[str,
     return curves
 
 
-def _segments(labels: np.ndarray) -> int:
-    """Number of maximal runs of 1 in a 0/1 array."""
-    if not labels.size:
-        return 0
-    padded = np.concatenate([[0], labels.astype(np.int8), [0]])
-    return int(np.sum(np.diff(padded) == 1))
-
-
 def phase_label_stats(run: Run) -> list[dict[str, Any]]:
     """Sanity table of the phase labels per task, over every episode of the run.
 
@@ -176,7 +169,7 @@ def phase_label_stats(run: Run) -> list[dict[str, Any]]:
         eps = [ep for ep in run.all_episodes if ep.task == task]
         steps = sum(ep.steps for ep in eps)
         operating = sum(int(ep.operating.sum()) for ep in eps)
-        segments = [_segments(ep.operating) for ep in eps]
+        segments = [len(phase_segments(ep.operating)) for ep in eps]
         rows.append({
             "task": task,
             "episodes": len(eps),
