@@ -101,6 +101,8 @@ def test_policy_config_dict_roundtrip_and_unknown_key():
     assert PolicyConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ValueError, match="widht"):
         PolicyConfig.from_dict({**config.to_dict(), "widht": 3})
+    with pytest.raises(ValueError, match=r"data must be a mapping of PolicyConfig fields, got data=\[\('obs_dim', 5\)\]"):
+        PolicyConfig.from_dict([("obs_dim", 5)])
 
 
 def test_default_model_size_is_in_the_briefed_range():

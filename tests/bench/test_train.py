@@ -151,6 +151,10 @@ def test_presets_and_their_overrides():
         TrainConfig.preset("huge")
     config = TrainConfig.preset("long")
     assert TrainConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ValueError, match=r"unknown TrainConfig field\(s\): \['stpes'\]"):
+        TrainConfig.from_dict({**config.to_dict(), "stpes": 3})
+    with pytest.raises(ValueError, match="data must be a mapping of TrainConfig fields"):
+        TrainConfig.from_dict(None)
 
 
 def test_learning_rate_warms_up_linearly_then_decays_by_cosine():

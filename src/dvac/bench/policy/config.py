@@ -4,11 +4,24 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, TypeVar
 
 from dvac._validate import require_bool, require_float, require_int
 
-__all__ = ["PolicyConfig"]
+__all__ = ["PolicyConfig", "config_from_dict"]
+
+_Config = TypeVar("_Config")
+
+
+def config_from_dict(cls: type[_Config], data: Mapping[str, Any]) -> _Config:
+    """The dataclass ``cls`` built from ``data`` (its ``to_dict()``); ``ValueError`` for a key that is not a field
+    (a typo is not ignored) or data that is not a mapping. The dataclass validates the values."""
+    if not isinstance(data, Mapping):
+        raise ValueError(f"data must be a mapping of {cls.__name__} fields, got data={data!r}")
+    unknown = sorted(set(data) - {f.name for f in fields(cls)})
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s): {unknown}")
+    return cls(**dict(data))
 
 
 @dataclass(frozen=True)
@@ -94,8 +107,4 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> PolicyConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` (a typo is not ignored)."""
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown PolicyConfig field(s): {unknown}")
-        return cls(**dict(data))
+        return config_from_dict(cls, data)
