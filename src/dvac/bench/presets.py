@@ -22,7 +22,7 @@ the line between fixed-8 and fixed-16)."""
 PEER_METHODS = (
     "te-m0.01",  # temporal ensembling, LeRobot's ACT coefficient
     "te-m0",
-    # the null model at several means, and the range measured on push in issue 10
+    # the null model at several means, and a range of lengths
     "random-mean2", "random-mean4", "random-mean6", "random-mean8", "random-mean10", "random-mean12", "random-6-16",
     # the plan's own geometry: MetaWorld actions are end-effector displacements, so ||a_k[:3]|| is the speed
     "speed-min", "speed-thr0.1", "speed-thr0.3",
@@ -37,8 +37,7 @@ SAMPLING_PEER_METHODS = (
 )
 """Multi-sample peers and the oracles (S x NFE, a query every step, or simulated look-aheads). bid-N4-n4-fwd
 needs the weak checkpoint (``train={"weak_checkpoint_at": ...}``); oracle-hindsight-k10 runs on the first 10
-layout seeds of each case only (measured: 45 s for two 100-step peg-insert episodes against fixed-4's 6.5 s,
-~280 NFE per decision, quick-size untrained policy, 2 envs, on a loaded 2-core machine)."""
+layout seeds of each case only, as its simulated look-aheads make an episode several times dearer than fixed-4's."""
 
 SMOKE_PEERS = (
     "te-m0.01", "random-mean4", "speed-min", "disagree-s4-eps0.1", "dvac-alpha2-hyst2", "spread-S4-alpha2",
@@ -61,8 +60,7 @@ class BenchPreset:
     """DART-style noise std on executed demonstration actions (labels stay clean)."""
     demo_perturb_fraction: float = 0.0
     """Share of recovery demonstrations, ``collect(..., perturb_fraction=...)``: the object displaced as in the
-    ``perturbed`` condition (default window and magnitude) and the expert recovering; 0 = none, the demonstrations
-    of earlier runs. The pipeline's ``prepare_data`` must pass it to ``collect``."""
+    ``perturbed`` condition (default window and magnitude) and the expert recovering; 0 = none."""
     multitask: bool = False
     """Train one policy over all tasks (conditioned on the task) instead of one per task."""
     policy: dict[str, Any] = field(default_factory=dict)
@@ -162,16 +160,14 @@ PRESETS: dict[str, BenchPreset] = {
         train={"steps": 60, "batch_size": 32, "warmup_steps": 10, "log_every": 10, "weak_checkpoint_at": 0.5},
         train_preset="default",
         episodes=3,
-        # the paper's rule, and one method of every peer family (each family runs end to end here; every
-        # method of the peers preset runs through run_unit in tests/bench/test_peers.py)
+        # the paper's rule and one method of every peer family, so each family runs end to end
         methods=("fixed-4", "fixed-16", "dvac-tau0.01", "dvac-alpha2", *SMOKE_PEERS),
         max_episode_steps=60,
         num_envs=3,
         num_steps=6,
         workers=1,
     ),
-    # `make bench`: three contact-rich cases where fixed horizons differ in success, chosen by measurement
-    # (see README): precise insertion, pushing to a goal, and grasping with noisy actuation.
+    # `make bench`: three contact-rich cases where fixed horizons differ in success (insertion, pushing, noisy grasping).
     "quick": BenchPreset(
         name="quick",
         cases=(
@@ -182,13 +178,7 @@ PRESETS: dict[str, BenchPreset] = {
         demos_per_task=40,
         train={"steps": 2500},
         episodes=50,
-        # Chosen by measurement, from the peers preset's run on these cases (20 seeds per method, README):
-        # the dense fixed frontier; the paper's rule at its two best measured alphas; random lengths bracketing
-        # DVAC's mean N_exec (the null curve needs >= 2); the best measured peer of each deployable family
-        # (speed-thr0.3, dvac-alpha2-smooth3, spread-S4-elbow, by pooled frontier gap); temporal ensembling,
-        # the field's standard (measured far below the frontier on peg-insert); and the hindsight oracle on
-        # 10 seeds (the only method with pooled headroom). Fixed tau dropped (pooled gaps -0.07 .. -0.23).
-        # Measured from scratch on the 2-core machine: 1,474 s end to end (over the 20-minute target).
+        # the dense fixed frontier, DVAC's two best alphas, the null model, each family's best peer and the oracle (README)
         methods=(
             *(f"fixed-{n}" for n in DENSE_FIXED),
             "dvac-alpha2", "dvac-alpha3",
@@ -198,11 +188,7 @@ PRESETS: dict[str, BenchPreset] = {
         ),
         max_episode_steps=300,
     ),
-    # Every peer of issue 10 on the quick cases and recipe: the dense fixed frontier, DVAC and its variants,
-    # the single-sample peers, random lengths at several means, the multi-sample peers and both oracles.
-    # Measured on a loaded 2-core machine: at --episodes 20, 2,760 episodes evaluated in ~27 min (16:35-17:02,
-    # with a test suite running beside it) after ~14 min of training; at the preset's 50 episodes expect
-    # about 2.5x the evaluation time, i.e. more than the 60-minute target on 2 cores (README).
+    # Every peer against DVAC on the quick cases and recipe: fixed frontier, DVAC variants, null model, samplers, oracles.
     "peers": BenchPreset(
         name="peers",
         cases=(
@@ -211,7 +197,7 @@ PRESETS: dict[str, BenchPreset] = {
             ("pick-place-v3", "actuation_noise"),
         ),
         demos_per_task=40,
-        # weak_checkpoint_at: BID's weak policy, the EMA after 20% of the same run (final weights unchanged)
+        # BID's weak policy: the EMA after 20% of the same run (final weights unchanged)
         train={"steps": 2500, "weak_checkpoint_at": 0.2},
         episodes=50,
         methods=(
@@ -222,17 +208,7 @@ PRESETS: dict[str, BenchPreset] = {
         ),
         max_episode_steps=300,
     ),
-    # Reaction to perturbations (issue 13): the quick recipe on 50% recovery demonstrations (the expert recovers
-    # from every default-window displacement: 20/20 kept on pick-place and on push), the perturbed case with its
-    # clean twin (same seeds: paired success and variance response, see dvac.bench.analysis.reaction).
-    # Measured (runs-probe13; 1 torch thread, default window (5, 15), magnitude 0.05; success of fixed-2/4/8/16,
-    # dvac-alpha2): pick-place perturbed 9/10/7/6/9 of 40 (clean 16/16/13/11/12 of 20) -- the only perturbed case
-    # ordered by horizon, but not significantly (fixed-4 vs fixed-16 McNemar p=0.34, fixed-2 vs 16 p=0.55);
-    # push perturbed 10/7/7/7/8 of 20 (clean 16/16/11/13/12) did not order and was left out. The variance does
-    # not rise at a displacement: V_total of the first chunk after it over the clean twin's at the same step has
-    # median 0.94-1.05 (above 1 in 40-60% of the episodes) on both tasks. 100 episodes to give the ordering a
-    # chance; an estimate from the probe's rate (~1.3 s per 300-step episode, 1 process): ~20 min of evaluation
-    # with 2 workers plus ~8 min of data and training, not measured.
+    # Reaction to perturbations: pick-place perturbed beside its clean twin (same seeds), on 50% recovery demonstrations.
     "perturb": BenchPreset(
         name="perturb",
         cases=(("pick-place-v3", "perturbed"), ("pick-place-v3", "clean")),
@@ -273,7 +249,7 @@ PRESETS: dict[str, BenchPreset] = {
         multitask=True,
         train={"steps": 30000},
         train_seeds=(0, 1, 2),
-        # >= 200 per cell: a paired gap of about 0.05-0.06 is resolvable (benchmarks/power.py; README).
+        # >= 200 per cell, so a paired gap of about 0.05-0.06 is resolvable (benchmarks/power.py)
         episodes=200,
         methods=tuple(default_methods(taus=(0.001, 0.01, 0.1))),
     ),
