@@ -17,9 +17,8 @@ from dvac.bench import report as R
 from dvac.bench.report import figures as F
 from dvac.bench.report.frontier_figures import frontier_figure, place_labels
 from dvac.bench.report.headline_text import ci_side, fmt_gap
-from dvac.bench.report.render import fmt_p
 from dvac.bench.stats import paired_breakdown
-from dvac.records import to_jsonable
+from dvac.records import atomic_write_json, episode_record, trace_entry, write_episodes
 
 METHODS = {
     "fixed-4": {"kind": "fixed", "n": 4},
@@ -71,7 +70,6 @@ def test_report_writes_and_references_every_figure(report: tuple[Path, R.ReportP
 def test_report_tables_and_headlines_come_from_the_data(report: tuple[Path, R.ReportPaths]) -> None:
     run_dir, paths = report
     summary = json.loads(paths.summary.read_text())
-    assert summary == json.loads(json.dumps(to_jsonable(A.summarize(A.load_run(run_dir)))))
     run = A.load_run(run_dir)
     sweep = json.loads(paths.analysis.read_text())["sweep"]
     assert [e["label"] for e in sweep] == [c.label for c in A.default_sweep_settings(A.select_episodes(run))]
@@ -82,34 +80,13 @@ def test_report_tables_and_headlines_come_from_the_data(report: tuple[Path, R.Re
                     "### Pooled over the 4 cases"):
         assert heading in markdown
     assert "time @ 0.2 s" in markdown
-    # One headline per task/condition, quoting the DVAC alpha=2 success rate and CI from summary.json.
+    # One headline per task/condition (their wording: test_known_run_summary_and_headline_by_hand).
     rows = {(r["task"], r["condition"], r["method"]): r for r in summary["rows"]}
     lines = R.headlines(run, summary)
     assert len(lines) == 4 + 4 + 1 + 1  # DVAC vs best fixed, frontier per case, pooled frontier, Holm
     for line, (task, condition) in zip(lines[:4], [(t, c) for t in ("reach-v3", "peg-insert-side-v3")
                                                for c in ("clean", "perturbed")], strict=True):
-        d, other = rows[(task, condition, "dvac-alpha2")], rows[(task, condition, "dvac-tau0.01")]
-        fixed = [rows[(task, condition, m)] for m in ("fixed-4", "fixed-8")]
-        best = sorted(fixed, key=lambda r: (-r["success_rate"], r["replans_mean"]))[0]
-        (pair,) = [p for p in summary["paired"] if (p["task"], p["condition"], p["dvac_method"], p["baseline_method"])
-                   == (task, condition, "dvac-alpha2", best["method"])]
-        if pair["p_value"] >= 0.05:
-            verdict = "not significant at 0.05"
-        else:
-            verdict = "significant at 0.05, " + ("DVAC better" if pair["dvac_only"] > pair["baseline_only"]
-                                                 else "the baseline better")
-        holm = "significant" if pair["p_holm"] < 0.05 else "not significant"
-        assert pair["p_holm"] >= pair["p_value"]
-        assert line == (
-            f"{task} / {condition}: DVAC α=2 (dvac-alpha2): {d['success_rate']:.2f} "
-            f"[{d['success_ci95'][0]:.2f}, {d['success_ci95'][1]:.2f}] vs best fixed {best['method']} "
-            f"{best['success_rate']:.2f} [{best['success_ci95'][0]:.2f}, {best['success_ci95'][1]:.2f}], "
-            f"replans {d['replans_mean']:.1f} vs {best['replans_mean']:.1f}; McNemar p={fmt_p(pair['p_value'])} "
-            f"on {pair['n_pairs']} paired seeds ({pair['dvac_only']} DVAC-only vs {pair['baseline_only']} "
-            f"baseline-only successes): {verdict}; Holm-adjusted over the run's {len(summary['paired'])} paired tests "
-            f"p={fmt_p(pair['p_holm'])}, {holm}. Other DVAC settings: dvac-tau0.01 {other['success_rate']:.2f} "
-            f"({other['replans_mean']:.1f} replans)."
-        )
+        assert line.startswith(f"{task} / {condition}: DVAC α=2 (dvac-alpha2): ")
         assert f"- {line}\n" in markdown
     # The frontier sentences quote each case's gaps from summary.json and call a winner only on a CI above zero.
     for line, (task, condition) in zip(lines[4:8], [(t, c) for t in ("reach-v3", "peg-insert-side-v3")
@@ -142,6 +119,89 @@ def test_report_tables_and_headlines_come_from_the_data(report: tuple[Path, R.Re
                              if line.startswith("| ") and (" | dvac | " in line or " | fixed | " in line)]
             assert table_methods == [r["method"] for r in case_rows]
     assert "Complete run" in markdown
+
+
+# A run whose every episode is written out below, so that its summary and headline are known by hand: one case,
+# six layout seeds, 40 steps per episode, four methods.
+KNOWN_SEEDS = (1_000_000, 1_000_007, 1_000_014, 1_000_021, 1_000_028, 1_000_035)
+KNOWN_EPISODES = {  # method: (success per seed, executed lengths of every episode's calls)
+    "fixed-4": ((True, True, True, True, False, False), [4] * 10),
+    "fixed-8": ((True, True, False, False, False, False), [8] * 5),
+    "dvac-alpha2": ((True,) * 6, [8, 8, 4, 4, 8, 8]),
+    "dvac-tau0.01": ((True, True, True, False, False, False), [5] * 8),
+}
+
+
+def _write_known_run(run_dir: Path) -> Path:
+    steps, chunk_size, num_steps = 40, 8, 10
+    (run_dir / A.EPISODES_DIR).mkdir(parents=True)
+    operating = [1 if 10 <= s < 20 else 0 for s in range(steps)]
+    units = []
+    for method, (successes, lengths) in KNOWN_EPISODES.items():
+        strategy = METHODS[method]
+        units.append({"task": "t", "condition": "clean", "method": method, "seeds": list(KNOWN_SEEDS)})
+        starts = np.cumsum([0, *lengths[:-1]])
+        variance = [0.001 * (k + 1) for k in range(chunk_size)]
+        trace = [trace_entry(step=int(s), n_exec=n, tau=0.01 if strategy["kind"] == "dvac" else None,
+                             v_total=sum(variance), variance=variance) for s, n in zip(starts, lengths, strict=True)]
+        records = [episode_record(task="t", condition="clean", method=method, strategy=strategy, seed=seed,
+                                  success=success, steps=steps, steps_to_success=37 if success else None,
+                                  policy_calls=len(lengths), nfe=len(lengths) * num_steps, exec_lengths=lengths,
+                                  inference_time_s=0.02 * len(lengths), sim_time_s=0.1, chunk_size=chunk_size,
+                                  operating=operating, trace=trace)
+                   for seed, success in zip(KNOWN_SEEDS, successes, strict=True)]
+        write_episodes(run_dir / A.EPISODES_DIR / A.UnitKey("t", "clean", method).filename, records)
+    atomic_write_json(run_dir / "run.json", {
+        "format_version": A.FORMAT_VERSION, "preset": "known", "config": {}, "versions": {},
+        "expected_units": units, "policy_latency_s": 0.02, "control_period_s": 0.0125,
+    })
+    return run_dir
+
+
+def test_known_run_summary_and_headline_by_hand(tmp_path: Path) -> None:
+    """Every number below is worked out from KNOWN_EPISODES, not by the code under test.
+
+    Wilson 95 % intervals (z = 1.95996) of k/6: 6/6 [0.6097, 1], 4/6 [0.3000, 0.9032], 3/6 [0.1876, 0.8124],
+    2/6 [0.0968, 0.7000]. Task time = 40 steps * 0.0125 s + calls * 0.02 s. Exact McNemar on the discordant
+    seeds: p = min(1, 2 P[Binomial(b + c, 1/2) <= min(b, c)]); Holm over the 4 paired tests multiplies the
+    sorted p-values (0.125, 0.5, 1, 1) by 4, 3, 2, 1, carries the running maximum and caps at 1.
+    """
+    paths = R.build_report(_write_known_run(tmp_path / "run"), latency_s=0.2)
+    summary = json.loads(paths.summary.read_text())
+    rows = {r["method"]: r for r in summary["rows"]}
+    expected = {  # success, Wilson CI, replans, exec length, calls per 100 steps, task time (s)
+        "fixed-4": (4 / 6, (0.29999, 0.90323), 10.0, 4.0, 25.0, 0.7),
+        "fixed-8": (2 / 6, (0.09677, 0.70001), 5.0, 8.0, 12.5, 0.6),
+        "dvac-alpha2": (1.0, (0.60967, 1.0), 6.0, 40 / 6, 15.0, 0.62),
+        "dvac-tau0.01": (0.5, (0.18762, 0.81238), 8.0, 5.0, 20.0, 0.66),
+    }
+    assert list(rows) == list(expected)
+    for method, (success, ci, replans, exec_len, per_100, time_s) in expected.items():
+        row = rows[method]
+        assert (row["episodes"], row["steps_mean"], row["nfe_mean"]) == (6, 40.0, 10 * replans), method
+        assert row["success_rate"] == pytest.approx(success)
+        assert row["success_ci95"] == pytest.approx(ci, abs=1e-5)
+        assert row["replans_mean"] == replans and row["exec_len_mean"] == pytest.approx(exec_len)
+        assert row["calls_per_100_steps"] == pytest.approx(per_100)
+        assert row["task_time_s_mean"] == pytest.approx(time_s)
+    paired = {(p["dvac_method"], p["baseline_method"]): p for p in summary["paired"]}
+    assert {k: (p["n_pairs"], p["both"], p["dvac_only"], p["baseline_only"], p["neither"], p["p_value"], p["p_holm"])
+            for k, p in paired.items()} == {
+        ("dvac-alpha2", "fixed-4"): (6, 4, 2, 0, 0, 0.5, 1.0),
+        ("dvac-alpha2", "fixed-8"): (6, 2, 4, 0, 0, 0.125, 0.5),
+        ("dvac-tau0.01", "fixed-4"): (6, 3, 0, 1, 2, 1.0, 1.0),
+        ("dvac-tau0.01", "fixed-8"): (6, 2, 1, 0, 3, 1.0, 1.0),
+    }
+    headline = (
+        "t / clean: DVAC α=2 (dvac-alpha2): 1.00 [0.61, 1.00] vs best fixed fixed-4 0.67 [0.30, 0.90], "
+        "replans 6.0 vs 10.0; McNemar p=0.5 on 6 paired seeds (2 DVAC-only vs 0 baseline-only successes): "
+        "not significant at 0.05; Holm-adjusted over the run's 4 paired tests p=1, not significant. "
+        "Other DVAC settings: dvac-tau0.01 0.50 (8.0 replans)."
+    )
+    assert R.headlines(A.load_run(tmp_path / "run"), summary)[0] == headline
+    assert f"- {headline}\n" in paths.markdown.read_text()
+    assert ("Paired McNemar tests: 4 in the run" in paths.markdown.read_text()
+            and "0 survive Holm's step-down adjustment" in paths.markdown.read_text())
 
 
 def test_headline_verdicts(tmp_path: Path) -> None:
