@@ -309,9 +309,9 @@ def test_bench_reduced_budgets_are_recorded(tmp_path):
 
 @pytest.mark.parametrize("command", ["bench", "eval"])
 def test_methods_help_names_every_registered_family(helptext, command):
-    from dvac.execution import FAMILIES
-
     import re
+
+    from dvac.execution import FAMILIES
 
     text = helptext([command])
     for family in FAMILIES:

@@ -12,9 +12,9 @@ import pyarrow.parquet as pq
 import pytest
 
 from dvac.bench import data as D
-from dvac.bench.data.storage import _sha256_file
 from dvac.bench.envs import EVAL_SEED_BASE, EnvConfig, expert_policy, make_env
 from dvac.bench.phases import smooth_phase_labels
+from dvac.records import file_sha256
 
 
 @pytest.fixture(scope="module")
@@ -30,6 +30,16 @@ def button_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("data") / "button"
     D.collect("button-press-topdown", 2, seed=0, out_dir=out, action_noise_std=0.1)
     return out
+
+
+def _expert_rollout(task, seed, *, env_config, action_noise_std=0.0):
+    """The scripted expert on layout ``seed`` alone, up to its first success (a check independent of collect's loop)."""
+    env = make_env(env_config, seed=seed)
+    try:
+        return D.rollout_expert(env, expert_policy(task), seed, action_noise_std=action_noise_std,
+                                steps_after_success=None)
+    finally:
+        env.close()
 
 
 def _files(directory):
@@ -163,8 +173,8 @@ def test_failed_demonstrations_are_dropped_and_counted(tmp_path):
     assert len(kept) == 3 and len(dropped) == meta["counts"]["episodes_dropped"] >= 1
     assert sorted(kept + dropped) == list(range(meta["counts"]["attempts"]))
     # Every dropped layout really fails within the limit, every kept one succeeds.
-    stats = D.expert_statistics("reach", meta["counts"]["attempts"], 0, env_config=config)
-    assert stats.successes == 3
+    outcomes = [_expert_rollout("reach", seed, env_config=config) for seed in range(meta["counts"]["attempts"])]
+    assert [e.layout_seed for e in outcomes if e.success] == kept
     dataset = D.load_dataset(out)
     assert np.all(np.diff(dataset.frame_index) != 0)
     assert meta["request"]["env_config"]["max_episode_steps"] == 45
@@ -263,14 +273,14 @@ def test_failed_recoveries_are_dropped_and_counted(tmp_path):
     # Each dropped seed really fails under the perturbed condition with the same noise.
     perturbed = EnvConfig("pick-place", condition="perturbed", perturbation_step_range=(15, 30))
     for seed in section["dropped_seeds"]:
-        stats = D.expert_statistics("pick-place", 1, seed, action_noise_std=0.1, env_config=perturbed)
-        assert stats.successes == 0 and stats.perturbed_episodes == 1
+        episode = _expert_rollout("pick-place", seed, action_noise_std=0.1, env_config=perturbed)
+        assert not episode.success and episode.perturbed
 
 
 def test_perturb_fraction_zero_changes_nothing(reach_dir, tmp_path):
     """The default: same data file, same metadata (no perturbation fields), so old datasets still match."""
     again = D.collect("reach", 3, seed=10, out_dir=tmp_path / "zero", action_noise_std=0.1, perturb_fraction=0.0)
-    assert _sha256_file(again / "data.parquet") == _sha256_file(reach_dir / "data.parquet")
+    assert file_sha256(again / "data.parquet") == file_sha256(reach_dir / "data.parquet")
     meta, old = (json.loads((d / "meta.json").read_text()) for d in (again, reach_dir))
     assert "perturbation" not in meta and "perturb_fraction" not in meta["request"]
     assert set(meta["request"]) == {"task", "num_episodes", "seed", "action_noise_std", "steps_after_success",
@@ -370,7 +380,7 @@ def test_garbage_parquet_with_a_matching_checksum_is_detected(broken):
     path = broken / "data.parquet"
     path.write_bytes(b"not parquet at all")
     meta = json.loads((broken / "meta.json").read_text())
-    meta["checksum"]["sha256"] = _sha256_file(path)
+    meta["checksum"]["sha256"] = file_sha256(path)
     (broken / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="not a readable Parquet file"):
         D.load_dataset(broken)
@@ -432,23 +442,3 @@ def test_dataset_validates_its_arrays():
         make(task_index=np.array([0, 0, 1, 1]))
     with pytest.raises(ValueError, match="single task"):
         make(task_index=np.array([0, 1, 1, 1]), tasks=("a", "b"))
-
-
-def test_expert_statistics_counts_successes_and_steps():
-    stats = D.expert_statistics("reach", 3, 0, env_config=EnvConfig("reach", max_episode_steps=100))
-    assert stats.episodes == 3 and stats.seeds == (0, 1, 2)
-    assert len(stats.steps_to_success) == stats.successes
-    summary = stats.to_dict()
-    assert summary["success_rate"] == stats.successes / 3
-    # Cross-check against plain rollouts.
-    expert = expert_policy("reach")
-    env = make_env(EnvConfig("reach", max_episode_steps=100), seed=0)
-    steps = []
-    for seed in range(3):
-        obs, _ = env.reset(seed=seed)
-        for t in range(100):
-            obs, _, terminated, truncated, info = env.step(expert(obs))
-            if info["success"]:
-                steps.append(t + 1)
-                break
-    assert tuple(steps) == stats.steps_to_success

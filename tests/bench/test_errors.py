@@ -180,7 +180,7 @@ def table():
 def test_a_full_disk_while_writing_the_parquet_file_names_the_dataset_file(tmp_path, monkeypatch, table):
     import pyarrow.parquet as pq
 
-    from dvac.bench.data.storage import _write_dataset_atomically
+    from dvac.bench.data.storage import write_dataset_atomically
 
     real_write_table = pq.write_table
 
@@ -191,13 +191,13 @@ def test_a_full_disk_while_writing_the_parquet_file_names_the_dataset_file(tmp_p
     monkeypatch.setattr(pq, "write_table", full_disk)
     out = tmp_path / "data" / "reach-v3"
     with pytest.raises(OSError) as caught:
-        _write_dataset_atomically(out, table, {"format": "x"}, overwrite=False)
+        write_dataset_atomically(out, table, {"format": "x"}, overwrite=False)
     assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(out / "data.parquet"))
     assert _listing(tmp_path / "data") == []  # the temporary directory is gone
 
 
 def test_a_full_disk_while_writing_meta_json_names_it(tmp_path, monkeypatch, table):
-    from dvac.bench.data.storage import _write_dataset_atomically
+    from dvac.bench.data.storage import write_dataset_atomically
 
     real_write_text = Path.write_text
 
@@ -210,7 +210,7 @@ def test_a_full_disk_while_writing_meta_json_names_it(tmp_path, monkeypatch, tab
     monkeypatch.setattr(Path, "write_text", full_disk)
     out = tmp_path / "data" / "reach-v3"
     with pytest.raises(OSError) as caught:
-        _write_dataset_atomically(out, table, {"format": "x"}, overwrite=False)
+        write_dataset_atomically(out, table, {"format": "x"}, overwrite=False)
     assert (caught.value.errno, caught.value.filename) == (errno.ENOSPC, str(out / "meta.json"))
     assert _listing(tmp_path / "data") == []
 

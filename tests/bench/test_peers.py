@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dvac.bench.evaluate import WorkUnit, _noise_for, _rollout_noise, run_unit
+from dvac.bench.evaluate import WorkUnit, run_unit
+from dvac.bench.noise import flow_noise, rollout_noise
 from dvac.bench.presets import DENSE_FIXED, PEER_METHODS, SAMPLING_PEER_METHODS, get_preset
 from dvac.execution import FAMILIES, ORACLE, parse_method
 from dvac.records import read_jsonl
@@ -151,13 +152,13 @@ def test_rollout_noise_for_querying_rows_only():
     ex = dvac.FixedHorizon(ScriptedPlan(index_plan(8)), 3, num_envs=3)
     ex.act(step_obs(3, 0))
     ex.reset([1])
-    noise = _rollout_noise(ex, np.array([0, 1, 2]), np.array([5, 6, 7]), (8, 2))
+    noise = rollout_noise(ex, np.array([0, 1, 2]), np.array([5, 6, 7]), (8, 2))
     assert noise.shape == (3, 8, 2) and not noise[[0, 2]].any()
-    np.testing.assert_array_equal(noise[1], _noise_for(6, 0, (8, 2)))
+    np.testing.assert_array_equal(noise[1], flow_noise(6, 0, (8, 2)))
     ex.num_samples = 4  # an S-sample executor gets (b, S, H, A), sample 0 = the single-sample noise
-    noise = _rollout_noise(ex, np.array([1]), np.array([5, 6, 7]), (8, 2))
+    noise = rollout_noise(ex, np.array([1]), np.array([5, 6, 7]), (8, 2))
     assert noise.shape == (1, 4, 8, 2)
-    np.testing.assert_array_equal(noise[0, 0], _noise_for(6, 0, (8, 2)))
+    np.testing.assert_array_equal(noise[0, 0], flow_noise(6, 0, (8, 2)))
     assert not np.array_equal(noise[0, 1], noise[0, 0])
 
 

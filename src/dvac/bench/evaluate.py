@@ -2,7 +2,7 @@
 
 One :class:`WorkUnit` is (task, condition, method, seeds). It runs B environments at once through the
 core's batched executors (the policy runs only for the environments that need a new chunk) and appends one
-JSON line per finished episode to ``RUN_DIR/episodes/<task>__<condition>__<method>.jsonl`` (fsynced, see
+JSON line per finished episode to its unit's file (named by :mod:`dvac.rundir`; fsynced, see
 :mod:`dvac.records`). A unit that is run again skips the seeds already recorded, so an interrupted
 evaluation resumes with no episode lost or counted twice; it reuses them only when their ``fingerprint``
 (what produced them, see :mod:`dvac.bench.fingerprint`) equals its own, and refuses otherwise.
@@ -11,9 +11,6 @@ Determinism: the flow noise of every policy call is drawn from ``(layout seed, c
 environment, and the network always runs on blocks of :data:`POLICY_BATCH_BLOCK` rows, so an episode's
 numbers (bitwise, on one machine and software stack) depend neither on which other episodes share its
 batch nor on the number of environments or workers, nor on resumption.
-
-Length (~415 lines): the rollout loop, its noise, and the fingerprinted record writing belong together so
-that every record is built where its numbers are produced.
 """
 
 from __future__ import annotations
@@ -29,11 +26,13 @@ from typing import Any
 import numpy as np
 
 import dvac
+from dvac._validate import require_int
 from dvac.execution import BuildContext, MethodSpec, parse_method
 from dvac.records import episode_record, read_jsonl, trace_entry, write_episodes
 from dvac.rundir import UnitKey, episodes_path
 
 from .fingerprint import check_recorded, checkpoint_document, episode_fingerprint, weights_sha256
+from .noise import rollout_noise
 
 __all__ = [
     "EvalConfig",
@@ -65,13 +64,9 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "num_steps", "tail", "torch_threads"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {name}={value!r}")
+            require_int(name, getattr(self, name), low=1)
         for name in ("env_workers", "latency_steps"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
-                raise ValueError(f"{name} must be an integer >= 0, got {name}={value!r}")
+            require_int(name, getattr(self, name), low=0)
         if not 2 <= self.tail <= self.num_steps:
             raise ValueError(
                 f"tail must satisfy 2 <= tail <= num_steps={self.num_steps}, got tail={self.tail}"
@@ -132,16 +127,6 @@ class UnitResult:
     inference_time_s: float
 
 
-def _noise_for(seed: int, step: int, shape: tuple[int, int], sample: int = 0) -> np.ndarray:
-    """Flow noise of the chunk planned at ``step`` of the episode with layout ``seed``: reproducible per env.
-
-    Sample 0 is the noise every single-sample method gets at that step (common random numbers across
-    methods); extra samples j > 0 of a multi-sample method have their own streams.
-    """
-    key = [seed, step, 0xF10] if sample == 0 else [seed, step, 0xF10, sample]
-    return np.random.default_rng(key).standard_normal(shape).astype(np.float32)
-
-
 _TRACE_KEYS = frozenset({"step", "n_exec", "tau", "v_total", "variance"})
 
 
@@ -155,18 +140,6 @@ def _trace_extra(decision: dvac.DecisionRecord) -> dict[str, Any]:
     if decision.offset:
         extra["offset"] = decision.offset
     return {**extra, **decision.signals}
-
-
-def _rollout_noise(executor: dvac.ChunkExecutor, active: np.ndarray, seeds: Any, shape: tuple[int, int]) -> np.ndarray:
-    """Noise for the rows of ``active`` that query the policy at this step (``executor.calls_policy``), keyed
-    by (layout seed, ``executor.noise_step``); zeros for the others. (b, H, A), or (b, S, H, A) for S samples."""
-    samples = executor.num_samples
-    noise = np.zeros((len(active), samples, *shape), dtype=np.float32)
-    keys = executor.noise_step[active]
-    for j in np.flatnonzero(executor.calls_policy[active]):
-        for k in range(samples):
-            noise[j, k] = _noise_for(int(seeds[active[j]]), int(keys[j]), shape, k)
-    return noise[:, 0] if samples == 1 else noise
 
 
 def run_unit(
@@ -241,7 +214,7 @@ def run_unit(
         for slot in range(num_envs):
             start(slot)
         while (active := np.flatnonzero(envs.running)).size:
-            noise = _rollout_noise(executor, active, envs.seeds, (horizon, action_dim))
+            noise = rollout_noise(executor, active, envs.seeds, (horizon, action_dim))
             batch = {
                 "observation": obs[active].astype(np.float32),
                 "prev_observation": prev_obs[active].astype(np.float32),

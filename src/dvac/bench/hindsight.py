@@ -19,11 +19,11 @@ def rollout_simulator(policy: Any, envs: Any, env_config: Any, *, task_index: in
     :class:`~dvac.bench.envs.SeededEnvBatch` (its ``get_state(slot)``), look-ahead envs made from ``env_config``;
     the look-ahead uses the same model and noise stream without the evaluation's batch padding."""
     from .envs import make_env
-    from .evaluate import _noise_for
+    from .noise import flow_noise
     from .policy import FlowChunkPolicy
 
     shape = (policy.chunk_size, policy.action_dim)
     lookahead = FlowChunkPolicy(policy.model, num_steps=policy.num_steps, tail=policy.tail)
     return Simulator(state_of=envs.get_state, make_env=lambda: make_env(env_config, seed=0),
-                     noise_for=lambda seed, step: _noise_for(seed, step, shape), lookahead_policy=lookahead,
+                     noise_for=lambda seed, step: flow_noise(seed, step, shape), lookahead_policy=lookahead,
                      task_index=task_index)

@@ -1,4 +1,4 @@
-"""Scripted-expert demonstrations: rollouts with DART noise, expert statistics, and :func:`collect`.
+"""Scripted-expert demonstrations: rollouts with DART noise and :func:`collect`.
 
 :func:`collect` rolls out MetaWorld's scripted expert (:func:`dvac.bench.envs.expert_policy`)
 with DART-style noise injection (Laskey et al., 2017): at every step the *executed* action is
@@ -28,14 +28,10 @@ noise of attempt i has its own RNG, seeded from ``(s + i, DART stream)``.
 
 The result is stored by :mod:`dvac.bench.data.storage` (Parquet + ``meta.json``, written
 atomically); a finished dataset is reused unless ``overwrite=True``.
-
-Length (~420 lines): the expert rollout, DART noise and the recovery-demonstration bookkeeping share one
-attempt loop (data/recovery.py already holds the counting).
 """
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from dataclasses import dataclass, replace
@@ -45,13 +41,14 @@ from typing import Any
 import numpy as np
 
 from dvac._validate import require_bool, require_float, require_int
+from dvac.bench.data.episode import ExpertEpisode
 from dvac.bench.data.recovery import RecoveryLog
 from dvac.bench.data.storage import (
     DATASET_FORMAT,
-    _episodes_to_table,
-    _holds_anything,
-    _reuse,
-    _write_dataset_atomically,
+    episodes_to_table,
+    holds_anything,
+    reuse_dataset,
+    write_dataset_atomically,
 )
 from dvac.bench.envs import (
     ACTION_DIM,
@@ -67,9 +64,7 @@ from dvac.records import package_versions
 __all__ = [
     "DEFAULT_ACTION_NOISE_STD",
     "ExpertEpisode",
-    "ExpertStatistics",
     "collect",
-    "expert_statistics",
     "rollout_expert",
 ]
 
@@ -79,67 +74,6 @@ expert's success with this noise: peg-insert-side 0.86 (0.88 without noise), doo
 push 0.99, and 1.00 on pick-place, button-press-topdown, drawer-open, reach, assembly and
 hammer; 0.2 drops assembly to 0.86 and pick-place to 0.95."""
 _DART_STREAM = 0xDA27  # mixed into the layout seed for the noise RNG
-
-
-@dataclass(frozen=True)
-class ExpertEpisode:
-    """One scripted-expert rollout (arrays are per frame, ``T`` frames)."""
-
-    layout_seed: int
-    success: bool
-    first_success_step: int | None
-    perturbed: bool  # the ``perturbed`` condition displaced something in this episode
-    observations: np.ndarray  # (T, 39) float32
-    actions: np.ndarray  # (T, 4) float32, clean expert labels
-    executed_actions: np.ndarray  # (T, 4) float32
-    rewards: np.ndarray  # (T,) float32
-    successes: np.ndarray  # (T,) bool
-    operating_raw: np.ndarray  # (T,) bool
-    perturbations: tuple = ()  # PerturbationRecord of every displacement applied, in step order
-
-
-@dataclass(frozen=True)
-class ExpertStatistics:
-    """Success and speed of the scripted expert on a set of layouts."""
-
-    task: str
-    condition: str
-    action_noise_std: float
-    max_episode_steps: int
-    seeds: tuple[int, ...]
-    successes: int
-    steps_to_success: tuple[int, ...]
-    """Number of steps up to and including the first success, of every successful episode."""
-    perturbed_episodes: int
-    """Episodes in which the ``perturbed`` condition actually displaced something (it waits
-    while the gripper touches the object, so a late window may never fire)."""
-    wall_time_s: float
-
-    @property
-    def episodes(self) -> int:
-        return len(self.seeds)
-
-    @property
-    def success_rate(self) -> float:
-        return self.successes / self.episodes if self.episodes else math.nan
-
-    def to_dict(self) -> dict[str, Any]:
-        steps = np.asarray(self.steps_to_success, dtype=np.float64)
-        return {
-            "task": self.task,
-            "condition": self.condition,
-            "action_noise_std": self.action_noise_std,
-            "max_episode_steps": self.max_episode_steps,
-            "episodes": self.episodes,
-            "successes": self.successes,
-            "success_rate": self.success_rate,
-            "perturbed_episodes": self.perturbed_episodes,
-            "steps_to_success_mean": float(steps.mean()) if steps.size else None,
-            "steps_to_success_median": float(np.median(steps)) if steps.size else None,
-            "steps_to_success_p90": float(np.percentile(steps, 90)) if steps.size else None,
-            "steps_to_success_max": int(steps.max()) if steps.size else None,
-            "wall_time_s": self.wall_time_s,
-        }
 
 
 def rollout_expert(
@@ -194,57 +128,6 @@ def rollout_expert(
     )
 
 
-def expert_statistics(
-    task: str,
-    num_episodes: int,
-    seed: int,
-    *,
-    action_noise_std: float = 0.0,
-    env_config: EnvConfig | None = None,
-) -> ExpertStatistics:
-    """Run the scripted expert on layouts ``seed, seed + 1, ...`` and count successes.
-
-    ``env_config`` (default: ``EnvConfig(task)``) sets the condition and step limit; episodes end
-    at the first success. ``action_noise_std`` adds DART-style noise to the executed actions.
-    """
-    task = resolve_task(task)
-    require_int("num_episodes", num_episodes, low=1)
-    require_int("seed", seed, low=0)
-    require_float("action_noise_std", action_noise_std, low=0.0)
-    config = _env_config_for(task, env_config)
-    env = make_env(config, seed=int(seed))
-    expert = expert_policy(task)
-    seeds = tuple(int(seed) + i for i in range(int(num_episodes)))
-    steps, successes, perturbed = [], 0, 0
-    started = time.perf_counter()
-    try:
-        for layout_seed in seeds:
-            episode = rollout_expert(
-                env,
-                expert,
-                layout_seed,
-                action_noise_std=action_noise_std,
-                steps_after_success=None,
-            )
-            perturbed += int(episode.perturbed)
-            if episode.success:
-                successes += 1
-                steps.append(int(episode.first_success_step) + 1)
-    finally:
-        env.close()
-    return ExpertStatistics(
-        task=task,
-        condition=config.condition,
-        action_noise_std=float(action_noise_std),
-        max_episode_steps=config.max_episode_steps,
-        seeds=seeds,
-        successes=successes,
-        steps_to_success=tuple(steps),
-        perturbed_episodes=perturbed,
-        wall_time_s=time.perf_counter() - started,
-    )
-
-
 def collect(
     task: str,
     num_episodes: int,
@@ -286,6 +169,51 @@ def collect(
         RuntimeError: fewer than ``num_episodes`` successes within ``max_attempts`` attempts.
     """
     task = resolve_task(task)
+    max_attempts = _checked_attempt_budget(num_episodes, seed, action_noise_std, steps_after_success, max_attempts)
+    overwrite = require_bool("overwrite", overwrite)
+    perturb_fraction = require_float("perturb_fraction", perturb_fraction, low=0.0, high=1.0)
+    config, perturbed_config = _collection_configs(task, env_config, perturb_fraction)
+    out_dir = Path(out_dir)
+    request = _collection_request(task, num_episodes, seed, action_noise_std, steps_after_success, config,
+                                  perturb_fraction)
+    if holds_anything(out_dir) and not overwrite:
+        return reuse_dataset(out_dir, request)
+
+    started = time.perf_counter()
+    attempts = _run_attempts(
+        task,
+        config,
+        perturbed_config,
+        num_episodes=int(num_episodes),
+        seed=int(seed),
+        max_attempts=int(max_attempts),
+        action_noise_std=action_noise_std,
+        steps_after_success=steps_after_success,
+        perturb_fraction=perturb_fraction,
+        progress=progress,
+    )
+    kept, dropped = attempts.kept, attempts.dropped
+    if len(kept) < num_episodes:
+        raise RuntimeError(
+            f"the {task} expert succeeded on only {len(kept)} of {len(kept) + len(dropped)} layouts "
+            f"(needed {num_episodes}); raise max_attempts or lower action_noise_std "
+            f"(={action_noise_std})"
+        )
+    table = episodes_to_table(task, kept, attempts.control_dt)
+    meta = _dataset_meta(task, request, int(max_attempts), attempts, table.num_rows, action_noise_std, started)
+    if perturbed_config is not None:
+        meta["perturbation"] = attempts.recovery.to_meta(perturb_fraction, perturbed_config)
+    write_dataset_atomically(out_dir, table, meta, overwrite=overwrite)
+    return out_dir
+
+
+def _checked_attempt_budget(
+    num_episodes: int, seed: int, action_noise_std: float, steps_after_success: int, max_attempts: int | None
+) -> int:
+    """:func:`collect`'s counts checked; returns ``max_attempts`` (default ``3 * num_episodes + 10``).
+
+    Raises ValueError when the attempts' layout seeds would reach the evaluation range.
+    """
     require_int("num_episodes", num_episodes, low=1)
     require_int("seed", seed, low=0)
     require_float("action_noise_std", action_noise_std, low=0.0)
@@ -298,18 +226,35 @@ def collect(
             f"seed={seed} with max_attempts={max_attempts} would use layout seeds >= "
             f"EVAL_SEED_BASE={EVAL_SEED_BASE}, which are reserved for evaluation"
         )
-    overwrite = require_bool("overwrite", overwrite)
-    perturb_fraction = require_float("perturb_fraction", perturb_fraction, low=0.0, high=1.0)
+    return max_attempts
+
+
+def _collection_configs(
+    task: str, env_config: EnvConfig | None, perturb_fraction: float
+) -> tuple[EnvConfig, EnvConfig | None]:
+    """``(config of the clean attempts, config of the perturbed ones or None)``; neither ends on success."""
     config = replace(_env_config_for(task, env_config), terminate_on_success=False)
-    perturbed_config = None
-    if perturb_fraction > 0:
-        if config.condition != "clean":
-            raise ValueError(
-                f"perturb_fraction={perturb_fraction} needs a clean env_config (its perturbed "
-                f"attempts use the perturbed condition), got condition={config.condition!r}"
-            )
-        perturbed_config = replace(config, condition="perturbed")
-    out_dir = Path(out_dir)
+    if perturb_fraction <= 0:
+        return config, None
+    if config.condition != "clean":
+        raise ValueError(
+            f"perturb_fraction={perturb_fraction} needs a clean env_config (its perturbed "
+            f"attempts use the perturbed condition), got condition={config.condition!r}"
+        )
+    return config, replace(config, condition="perturbed")
+
+
+def _collection_request(
+    task: str,
+    num_episodes: int,
+    seed: int,
+    action_noise_std: float,
+    steps_after_success: int,
+    config: EnvConfig,
+    perturb_fraction: float,
+) -> dict[str, Any]:
+    """``meta.json``'s ``request``: what determines the contents (max_attempts only decides whether collect
+    gives up), so that a reused dataset is the one asked for."""
     request = {
         "task": task,
         "num_episodes": int(num_episodes),
@@ -317,15 +262,38 @@ def collect(
         "action_noise_std": float(action_noise_std),
         "steps_after_success": int(steps_after_success),
         "env_config": config.to_dict(),
-    }  # what determines the contents (max_attempts only decides whether collect gives up)
+    }
     if perturb_fraction > 0:  # absent at 0, so older datasets keep matching their request
         request["perturb_fraction"] = perturb_fraction
-    if _holds_anything(out_dir) and not overwrite:
-        return _reuse(out_dir, request)
+    return request
 
-    started = time.perf_counter()
-    env = make_env(config, seed=int(seed))
-    perturbed_env = None if perturbed_config is None else make_env(perturbed_config, seed=int(seed))
+
+@dataclass(frozen=True)
+class _Attempts:
+    """What the attempt loop of :func:`collect` produced."""
+
+    kept: list[ExpertEpisode]
+    dropped: list[int]  # layout seeds of the failed attempts, in order
+    recovery: RecoveryLog
+    control_dt: float
+
+
+def _run_attempts(
+    task: str,
+    config: EnvConfig,
+    perturbed_config: EnvConfig | None,
+    *,
+    num_episodes: int,
+    seed: int,
+    max_attempts: int,
+    action_noise_std: float,
+    steps_after_success: int,
+    perturb_fraction: float,
+    progress: bool,
+) -> _Attempts:
+    """Roll out attempts ``seed, seed + 1, ...`` until ``num_episodes`` succeed or ``max_attempts`` are spent."""
+    env = make_env(config, seed=seed)
+    perturbed_env = None if perturbed_config is None else make_env(perturbed_config, seed=seed)
     expert = expert_policy(task)
     kept: list[ExpertEpisode] = []
     dropped: list[int] = []
@@ -334,9 +302,9 @@ def collect(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=int(num_episodes), desc=f"collect {task}", unit="demo")
+        bar = tqdm(total=num_episodes, desc=f"collect {task}", unit="demo")
     try:
-        for attempt in range(int(max_attempts)):
+        for attempt in range(max_attempts):
             if len(kept) == num_episodes:
                 break
             perturb = perturbed_env is not None and recovery.perturb_next(
@@ -345,7 +313,7 @@ def collect(
             episode = rollout_expert(
                 perturbed_env if perturb else env,
                 expert,
-                int(seed) + attempt,
+                seed + attempt,
                 action_noise_std=action_noise_std,
                 steps_after_success=steps_after_success,
             )
@@ -364,29 +332,36 @@ def collect(
             perturbed_env.close()
         if bar is not None:
             bar.close()
-    if len(kept) < num_episodes:
-        raise RuntimeError(
-            f"the {task} expert succeeded on only {len(kept)} of {len(kept) + len(dropped)} layouts "
-            f"(needed {num_episodes}); raise max_attempts or lower action_noise_std "
-            f"(={action_noise_std})"
-        )
-    table = _episodes_to_table(task, kept, control_dt)
-    meta = {
+    return _Attempts(kept, dropped, recovery, control_dt)
+
+
+def _dataset_meta(
+    task: str,
+    request: dict[str, Any],
+    max_attempts: int,
+    attempts: _Attempts,
+    frames: int,
+    action_noise_std: float,
+    started: float,
+) -> dict[str, Any]:
+    """``meta.json`` of a finished collection, less its checksum and perturbation sections."""
+    kept = attempts.kept
+    return {
         "format": DATASET_FORMAT,
         "storage": "Parquet via pyarrow (the storage format of LeRobot datasets), one row per frame",
         "tasks": [task],
         "request": request,
-        "max_attempts": int(max_attempts),
+        "max_attempts": max_attempts,
         "seed_scheme": (
             f"attempt i uses layout seed seed + i; training seeds are < {EVAL_SEED_BASE}, "
             f"evaluation seeds start at {EVAL_SEED_BASE} (dvac.bench.envs.evaluation_seeds)"
         ),
-        "seeds": {"kept": [e.layout_seed for e in kept], "dropped": dropped},
+        "seeds": {"kept": [e.layout_seed for e in kept], "dropped": attempts.dropped},
         "counts": {
             "episodes_kept": len(kept),
-            "episodes_dropped": len(dropped),
-            "attempts": len(kept) + len(dropped),
-            "frames": table.num_rows,
+            "episodes_dropped": len(attempts.dropped),
+            "attempts": len(kept) + len(attempts.dropped),
+            "frames": frames,
         },
         "episode_lengths": [int(e.actions.shape[0]) for e in kept],
         "first_success_steps": [int(e.first_success_step) for e in kept],
@@ -399,7 +374,7 @@ def collect(
             "frame's 18 entries, goal xyz; unbounded",
         },
         "action_space": {"shape": [ACTION_DIM], "dtype": "float32", "low": -1.0, "high": 1.0},
-        "control_dt_s": control_dt,
+        "control_dt_s": attempts.control_dt,
         "noise": {
             "kind": "DART: executed = clip(expert + N(0, std^2), -1, 1); recorded label = expert",
             "action_noise_std": float(action_noise_std),
@@ -408,10 +383,6 @@ def collect(
         "versions": package_versions(("metaworld", "mujoco", "numpy", "pyarrow", "gymnasium", "dvac")),
         "collection_time_s": round(time.perf_counter() - started, 3),
     }
-    if perturbed_config is not None:
-        meta["perturbation"] = recovery.to_meta(perturb_fraction, perturbed_config)
-    _write_dataset_atomically(out_dir, table, meta, overwrite=overwrite)
-    return out_dir
 
 
 def _env_config_for(task: str, env_config: EnvConfig | None) -> EnvConfig:

@@ -30,7 +30,6 @@ that is renamed into place at the end, so an interrupted collection leaves nothi
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -38,16 +37,14 @@ import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from dvac._oserror import naming_the_file
+from dvac.bench.data.episode import ExpertEpisode
 from dvac.bench.envs import ACTION_DIM, OBSERVATION_DIM
 from dvac.bench.phases import smooth_phase_labels
-
-if TYPE_CHECKING:  # only for the annotation (collection imports this module)
-    from dvac.bench.data.collection import ExpertEpisode
+from dvac.records import file_sha256
 
 __all__ = [
     "DATASET_FORMAT",
@@ -55,7 +52,11 @@ __all__ = [
     "META_FILE",
     "Dataset",
     "concatenate_datasets",
+    "episodes_to_table",
+    "holds_anything",
     "load_dataset",
+    "reuse_dataset",
+    "write_dataset_atomically",
 ]
 
 DATASET_FORMAT = "dvac-demonstrations/1"
@@ -183,7 +184,7 @@ def load_dataset(path: str | os.PathLike | Sequence[str | os.PathLike]) -> Datas
         tasks = tuple(meta["tasks"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{meta_path} lacks a required field: {exc!r}") from exc
-    actual_sha = _sha256_file(data_path)
+    actual_sha = file_sha256(data_path)
     if actual_sha != expected_sha:
         raise ValueError(
             f"{data_path}: SHA-256 {actual_sha[:16]}... does not match meta.json's "
@@ -260,7 +261,7 @@ def concatenate_datasets(datasets: Sequence[Dataset]) -> Dataset:
 # -- storage helpers ----------------------------------------------------------------------------
 
 
-def _episodes_to_table(task: str, episodes: Sequence[ExpertEpisode], control_dt: float):
+def episodes_to_table(task: str, episodes: Sequence[ExpertEpisode], control_dt: float):
     """The Parquet table (columns in the module docstring) of one task's kept episodes."""
     import pyarrow as pa
 
@@ -311,7 +312,7 @@ def _fixed_size_column(table, name: str, width: int, data_path: Path) -> np.ndar
     return values.reshape(len(column), width).copy()
 
 
-def _write_dataset_atomically(out_dir: Path, table, meta: dict, *, overwrite: bool) -> None:
+def write_dataset_atomically(out_dir: Path, table, meta: dict, *, overwrite: bool) -> None:
     """Write into a temporary sibling directory, then rename it to ``out_dir``.
 
     A failed write (a full disk) raises an OSError naming the dataset file it was writing (the one in
@@ -325,7 +326,7 @@ def _write_dataset_atomically(out_dir: Path, table, meta: dict, *, overwrite: bo
     try:
         with naming_the_file(out_dir / DATA_FILE):
             pq.write_table(table, tmp / DATA_FILE)
-        meta = {**meta, "checksum": {"sha256": _sha256_file(tmp / DATA_FILE), "file": DATA_FILE}}
+        meta = {**meta, "checksum": {"sha256": file_sha256(tmp / DATA_FILE), "file": DATA_FILE}}
         meta_tmp = tmp / f"{META_FILE}.tmp"
         with naming_the_file(out_dir / META_FILE):
             meta_tmp.write_text(json.dumps(meta, indent=2) + "\n")
@@ -346,11 +347,12 @@ def _write_dataset_atomically(out_dir: Path, table, meta: dict, *, overwrite: bo
         raise
 
 
-def _holds_anything(path: Path) -> bool:
+def holds_anything(path: Path) -> bool:
+    """Whether ``path`` exists as a file or a non-empty directory (so writing there would replace something)."""
     return path.exists() and (not path.is_dir() or any(path.iterdir()))
 
 
-def _reuse(out_dir: Path, request: dict) -> Path:
+def reuse_dataset(out_dir: Path, request: dict) -> Path:
     """Return ``out_dir`` if it holds the finished dataset that ``request`` asks for."""
     try:
         dataset = load_dataset(out_dir)
@@ -369,11 +371,3 @@ def _reuse(out_dir: Path, request: dict) -> Path:
             "pass overwrite=True or choose another out_dir"
         )
     return out_dir
-
-
-def _sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()

@@ -11,6 +11,7 @@ import numpy as np
 
 from dvac.bench.analysis.phase_stats import log10_vtotal_by_phase
 from dvac.bench.analysis.run import Episode, Run, select_episodes, unique
+from dvac.bench.phases import phase_segments
 from dvac.bench.report.canvas import FIGURE_DPI, FIGURE_SIZE_IN, legend_outside, no_data
 from dvac.bench.report.canvas import new_figure as _new_figure
 from dvac.bench.report.canvas import plain_log_ticks as _plain_log_ticks
@@ -28,13 +29,6 @@ FIXED_COLOR, DVAC_COLOR = "#4c72b0", "#dd8452"
 def _grid(n: int) -> tuple[int, int]:
     cols = min(n, 3)
     return math.ceil(n / cols), cols
-
-
-def _operating_segments(labels: np.ndarray) -> list[tuple[int, int]]:
-    """``[(start, end_exclusive), ...]`` of the OPERATING runs in a 0/1 array."""
-    padded = np.concatenate([[0], labels.astype(np.int8), [0]])
-    edges = np.diff(padded)
-    return list(zip(np.flatnonzero(edges == 1).tolist(), np.flatnonzero(edges == -1).tolist(), strict=True))
 
 
 def _timeline_episode(run: Run, task: str) -> Episode | None:
@@ -83,7 +77,7 @@ def timeline_figure(run: Run, task: str) -> Any:
     ep = _timeline_episode(run, task)
     fig, axes = _new_figure(2, 1, sharex=True, height_ratios=[3, 1])
     top, bottom = axes[0, 0], axes[1, 0]
-    segments = _operating_segments(ep.operating)
+    segments = phase_segments(ep.operating)
     for n, (start, end) in enumerate(segments):
         for ax in (top, bottom):
             ax.axvspan(start, end, color="#f2c14e", alpha=0.35, lw=0, label="OPERATING" if n == 0 and ax is top
