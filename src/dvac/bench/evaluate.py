@@ -149,39 +149,62 @@ def run_unit(
     import torch
 
     from .envs import EnvConfig
-    from .envs.process_batch import make_env_batch
-    from .policy import FlowChunkPolicy, load_checkpoint
 
     cfg = EvalConfig(**unit.eval)
     torch.set_num_threads(cfg.torch_threads)
     method = parse_method(unit.method)
-    needs = method.needs
     unit = _seeds_for(method, unit)  # an expensive method may declare that it runs the first K seeds only
     env_config = EnvConfig(task=unit.task, condition=unit.condition, **unit.env)
-    path = unit.path
-    # Reuse only episodes made by exactly this unit's checkpoint, settings and versions.
     fingerprint = unit_fingerprint(unit)
-    recorded = read_jsonl(path)
-    check_recorded(path, recorded, fingerprint)
-    done = {int(r["seed"]) for r in recorded}
-    todo = deque(s for s in unit.seeds if s not in done)
-    successes = sum(bool(r["success"]) for r in recorded if int(r["seed"]) in set(unit.seeds))
+    todo, successes = _resume(unit, fingerprint)
     if not todo:
         return UnitResult(unit.key, 0, len(unit.seeds), successes, 0, 0.0)
+    policy, task_index = _load_policy(unit, cfg, method, env_config.task)
+    envs, executor = _envs_and_executor(unit, cfg, method, policy, env_config, task_index, min(cfg.num_envs, len(todo)))
+    try:
+        done = _roll_out(unit, env_config, method, policy, envs, executor, todo, task_index, fingerprint, on_episode)
+    finally:
+        envs.close()
+        if hasattr(executor, "close"):  # e.g. an oracle's look-ahead envs
+            executor.close()
+    return UnitResult(unit.key, done.episodes, len(unit.seeds), successes + done.successes, done.calls,
+                      done.inference_s)
+
+
+def _resume(unit: WorkUnit, fingerprint: dict[str, Any]) -> tuple[deque[int], int]:
+    """The seeds still to run (in planned order) and the successes already recorded among the planned ones.
+
+    Reuses only episodes made by exactly this unit's checkpoint, settings and versions (refuses others).
+    """
+    recorded = read_jsonl(unit.path)
+    check_recorded(unit.path, recorded, fingerprint)
+    done = {int(r["seed"]) for r in recorded}
+    planned = set(unit.seeds)
+    todo = deque(s for s in unit.seeds if s not in done)
+    return todo, sum(bool(r["success"]) for r in recorded if int(r["seed"]) in planned)
+
+
+def _load_policy(unit: WorkUnit, cfg: EvalConfig, method: MethodSpec, task: str) -> tuple[Any, int | None]:
+    """The unit's chunk policy (fixed-size blocks; the variance over the method's own tail L if it has one,
+    else the run's) and the task index a multi-task checkpoint needs."""
+    from .policy import FlowChunkPolicy, load_checkpoint
 
     model = load_checkpoint(unit.checkpoint)
-    policy_cfg = model.config
-    method.check_chunk_size(policy_cfg.chunk_size)
-    task_index = _task_index(unit.checkpoint, env_config.task, policy_cfg.num_tasks)
-    # Every method records the variance; a DVAC method with its own tail L computes it over that L.
+    method.check_chunk_size(model.config.chunk_size)
+    task_index = _task_index(unit.checkpoint, task, model.config.num_tasks)
     tail = method.variance_tail or cfg.tail
-    policy = FlowChunkPolicy(model, num_steps=cfg.num_steps, tail=tail, batch_block=POLICY_BATCH_BLOCK)
-    horizon, action_dim = policy.chunk_size, policy.action_dim
+    return FlowChunkPolicy(model, num_steps=cfg.num_steps, tail=tail, batch_block=POLICY_BATCH_BLOCK), task_index
 
-    num_envs = min(cfg.num_envs, len(todo))
-    # The method gets what it declared: an early checkpoint of the same run, the simulator's snapshots
-    # (which need the environments in this process, not in env worker processes).
-    weak = _weak_policy(unit.checkpoint, cfg.num_steps, tail) if needs.weak_policy else None
+
+def _envs_and_executor(unit: WorkUnit, cfg: EvalConfig, method: MethodSpec, policy: Any, env_config: Any,
+                       task_index: int | None, num_envs: int) -> tuple[Any, dvac.ChunkExecutor]:
+    """The environments and the method's executor, built with what the method declared it needs: an early
+    checkpoint of the same run, the simulator's snapshots (which need the environments in this process, not
+    in env worker processes)."""
+    from .envs.process_batch import make_env_batch
+
+    needs = method.needs
+    weak = _weak_policy(unit.checkpoint, cfg.num_steps, policy.tail) if needs.weak_policy else None
     envs = make_env_batch(env_config, num_envs, 0 if needs.simulator else cfg.env_workers)
     try:
         simulator = None
@@ -195,12 +218,31 @@ def run_unit(
         envs.close()
         raise
     policy.return_estimates = executor.needs_estimates  # e.g. per-dimension variance weights
+    return envs, executor
+
+
+@dataclass
+class _Done:
+    """What one rollout loop recorded."""
+
+    episodes: int = 0
+    successes: int = 0
+    calls: int = 0
+    """Batched policy calls (one per step at which any environment queried)."""
+    inference_s: float = 0.0
+
+
+def _roll_out(unit: WorkUnit, env_config: Any, method: MethodSpec, policy: Any, envs: Any,
+              executor: dvac.ChunkExecutor, todo: deque[int], task_index: int | None, fingerprint: dict[str, Any],
+              on_episode: Callable[[dict[str, Any]], None] | None) -> _Done:
+    """Step every environment until ``todo`` is empty and every episode has ended, appending each finished
+    episode's record at once; a freed slot starts the next seed."""
+    horizon, action_dim = policy.chunk_size, policy.action_dim
+    num_envs = executor.num_envs
     obs = np.zeros((num_envs, envs.observation_dim))
     prev_obs = np.zeros_like(obs)
     inference_s = np.zeros(num_envs)
-    new_records = 0
-    total_calls = 0
-    total_inference = 0.0
+    done = _Done()
 
     def start(slot: int) -> None:
         seed = int(todo.popleft())
@@ -210,58 +252,40 @@ def run_unit(
         executor.pop_records(slot)
         inference_s[slot] = 0.0
 
-    try:
-        for slot in range(num_envs):
-            start(slot)
-        while (active := np.flatnonzero(envs.running)).size:
-            noise = rollout_noise(executor, active, envs.seeds, (horizon, action_dim))
-            batch = {
-                "observation": obs[active].astype(np.float32),
-                "prev_observation": prev_obs[active].astype(np.float32),
-                "noise": noise,
-            }
-            if task_index is not None:
-                batch["task_index"] = np.full(len(active), task_index, dtype=np.int64)
-            calls_before = executor.queries[active].copy()  # every query costs inference time, shadow ones too
-            t0 = time.perf_counter()
-            actions = executor.act(batch, env_ids=active)
-            elapsed = time.perf_counter() - t0
-            replanned = active[executor.queries[active] > calls_before]
-            if replanned.size:
-                inference_s[replanned] += elapsed / replanned.size
-                total_calls += 1
-                total_inference += elapsed
-            result = envs.step(actions, active)
-            prev_obs[active] = obs[active]
-            obs[active] = result.obs
-            for j in np.flatnonzero(result.done):
-                slot = int(active[j])
-                rec = _episode_record(
-                    unit,
-                    env_config,
-                    method,
-                    horizon,
-                    executor,
-                    slot,
-                    result.summaries[j],
-                    float(inference_s[slot]),
-                    float(result.sim_time_s[j]),
-                    fingerprint,
-                )
-                _write_episode(path, rec)
-                new_records += 1
-                successes += int(rec["success"])
-                if on_episode is not None:
-                    on_episode(rec)
-                if todo:
-                    start(slot)
-    finally:
-        envs.close()
-        if hasattr(executor, "close"):  # e.g. an oracle's look-ahead envs
-            executor.close()
-    return UnitResult(
-        unit.key, new_records, len(unit.seeds), successes, total_calls, total_inference
-    )
+    for slot in range(num_envs):
+        start(slot)
+    while (active := np.flatnonzero(envs.running)).size:
+        batch = {
+            "observation": obs[active].astype(np.float32),
+            "prev_observation": prev_obs[active].astype(np.float32),
+            "noise": rollout_noise(executor, active, envs.seeds, (horizon, action_dim)),
+        }
+        if task_index is not None:
+            batch["task_index"] = np.full(len(active), task_index, dtype=np.int64)
+        calls_before = executor.queries[active].copy()  # every query costs inference time, shadow ones too
+        t0 = time.perf_counter()
+        actions = executor.act(batch, env_ids=active)
+        elapsed = time.perf_counter() - t0
+        replanned = active[executor.queries[active] > calls_before]
+        if replanned.size:
+            inference_s[replanned] += elapsed / replanned.size
+            done.calls += 1
+            done.inference_s += elapsed
+        result = envs.step(actions, active)
+        prev_obs[active] = obs[active]
+        obs[active] = result.obs
+        for j in np.flatnonzero(result.done):
+            slot = int(active[j])
+            rec = _episode_record(unit, env_config, method, horizon, executor, slot, result.summaries[j],
+                                  float(inference_s[slot]), float(result.sim_time_s[j]), fingerprint)
+            _write_episode(unit.path, rec)
+            done.episodes += 1
+            done.successes += int(rec["success"])
+            if on_episode is not None:
+                on_episode(rec)
+            if todo:
+                start(slot)
+    return done
 
 
 def _episode_record(
