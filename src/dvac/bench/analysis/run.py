@@ -280,42 +280,9 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
     episodes: dict[UnitKey, tuple[Episode, ...]] = {}
     weights: dict[tuple[str, str, int], dict[str, str]] = {}  # case -> weights hash -> first file holding it
     for key, path in files.items():
-        if path is None:
-            episodes[key] = ()
-            continue
-        by_seed: dict[int, Episode] = {}
-        def note_torn(lineno: int, name: str = path.name) -> None:
-            notes.append(f"{name}:{lineno}: skipped a truncated last line (interrupted write)")
-
-        for lineno, record in enumerate(read_jsonl(path, on_torn=note_torn), start=1):
-            episode = Episode.from_record(record, where=f"{path}:{lineno}", train_seed=key.train_seed)
-            fingerprint = record.get("fingerprint")
-            if isinstance(fingerprint, Mapping) and fingerprint.get("weights_sha256"):
-                weights.setdefault(key.case, {}).setdefault(str(fingerprint["weights_sha256"]), path.name)
-            if episode.key != key:
-                raise ValueError(f"{path}:{lineno}: record is for {tuple(episode.key)}, but the file is for {tuple(key)}")
-            if episode.seed in by_seed:
-                notes.append(f"{path.name}: seed {episode.seed} appears more than once; kept the last")
-            by_seed[episode.seed] = episode
-        outside = sorted(set(by_seed) - planned_seeds[key]) if key in planned_seeds else []
-        if outside:
-            notes.append(f"{path.name}: {len(outside)} recorded episode(s) of seeds this run does not plan were "
-                         f"left out (seeds {outside[0]}..{outside[-1]}); the summary uses the "
-                         f"{len(planned_seeds[key])} planned seeds only")
-            for seed in outside:
-                del by_seed[seed]
-        episodes[key] = tuple(by_seed[s] for s in sorted(by_seed))
-
+        episodes[key] = () if path is None else _load_unit(path, key, planned_seeds.get(key), notes, weights)
     _check_one_policy_per_case(weights)
-    missing = []
-    for unit in expected:
-        found = {ep.seed for ep in episodes.get(unit.key, ())}
-        absent = [s for s in unit.seeds if s not in found]
-        if not absent:
-            continue
-        reason = "no episode file" if files.get(unit.key) is None else "incomplete"
-        missing.append({**unit.key._asdict(), "reason": reason, "expected": len(unit.seeds),
-                        "found": len(unit.seeds) - len(absent), "missing_seeds": absent})
+    missing = _missing(expected, episodes, files)
     latency, period = plan.get_float("policy_latency_s"), plan.get_float("control_period_s")
     return Run(
         run_dir=run_dir,
@@ -331,6 +298,49 @@ def load_run(run_dir: str | os.PathLike[str]) -> Run:
         missing=tuple(missing),
         notes=tuple(notes),
     )
+
+
+def _load_unit(path: Path, key: UnitKey, planned: set[int] | None, notes: list[str],
+               weights: dict[tuple[str, str, int], dict[str, str]]) -> tuple[Episode, ...]:
+    """One unit's episodes, by seed (a repeated seed keeps its last line; seeds outside ``planned`` are left
+    out), with every oddity noted; each record's weights hash is kept in ``weights`` by case."""
+    by_seed: dict[int, Episode] = {}
+
+    def note_torn(lineno: int) -> None:
+        notes.append(f"{path.name}:{lineno}: skipped a truncated last line (interrupted write)")
+
+    for lineno, record in enumerate(read_jsonl(path, on_torn=note_torn), start=1):
+        episode = Episode.from_record(record, where=f"{path}:{lineno}", train_seed=key.train_seed)
+        fingerprint = record.get("fingerprint")
+        if isinstance(fingerprint, Mapping) and fingerprint.get("weights_sha256"):
+            weights.setdefault(key.case, {}).setdefault(str(fingerprint["weights_sha256"]), path.name)
+        if episode.key != key:
+            raise ValueError(f"{path}:{lineno}: record is for {tuple(episode.key)}, but the file is for {tuple(key)}")
+        if episode.seed in by_seed:
+            notes.append(f"{path.name}: seed {episode.seed} appears more than once; kept the last")
+        by_seed[episode.seed] = episode
+    outside = sorted(set(by_seed) - planned) if planned is not None else []
+    if outside:
+        notes.append(f"{path.name}: {len(outside)} recorded episode(s) of seeds this run does not plan were "
+                     f"left out (seeds {outside[0]}..{outside[-1]}); the summary uses the "
+                     f"{len(planned)} planned seeds only")
+        for seed in outside:
+            del by_seed[seed]
+    return tuple(by_seed[s] for s in sorted(by_seed))
+
+
+def _missing(expected: Sequence[PlannedUnit], episodes: Mapping[UnitKey, tuple[Episode, ...]],
+             files: Mapping[UnitKey, Path | None]) -> list[dict[str, Any]]:
+    """Planned units or seeds without a finished episode, with the reason."""
+    missing = []
+    for unit in expected:
+        found = {ep.seed for ep in episodes.get(unit.key, ())}
+        absent = [s for s in unit.seeds if s not in found]
+        if absent:
+            reason = "no episode file" if files.get(unit.key) is None else "incomplete"
+            missing.append({**unit.key._asdict(), "reason": reason, "expected": len(unit.seeds),
+                            "found": len(unit.seeds) - len(absent), "missing_seeds": absent})
+    return missing
 
 
 def _check_one_policy_per_case(weights: Mapping[tuple[str, str, int], Mapping[str, str]]) -> None:
