@@ -30,7 +30,6 @@ NumPy and the standard library only.
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import os
 import time
@@ -50,6 +49,7 @@ from .records import (
     first_difference,
     package_versions,
     read_jsonl,
+    short_json,
     trace_entry,
     write_episodes,
 )
@@ -82,10 +82,6 @@ def _learnt_strategy(executor: ChunkExecutor) -> dict[str, Any] | None:
     return None
 
 
-def _show(value: Any) -> str:
-    """A JSON value shortened for a one-line message."""
-    text = json.dumps(value, separators=(",", ":"))
-    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _strategy(strategy: Any) -> dict[str, Any] | None:
@@ -346,7 +342,7 @@ class TraceRecorder:
             if difference is not None:
                 name, old, new = difference
                 raise ValueError(f"{self.path} holds {count} episode(s) recorded with a different {name} "
-                                 f"(recorded {_show(old)}, now {_show(new)}): appending would mix two "
+                                 f"(recorded {short_json(old)}, now {short_json(new)}): appending would mix two "
                                  f"recordings in one unit; {way_out}")
 
     # ------------------------------------------------------------------------------------------ switching on
@@ -368,9 +364,9 @@ class TraceRecorder:
             if self.strategy is not None and learnt != self.strategy:
                 name, old, new = first_difference(self.strategy, learnt) or ("value", self.strategy, learnt)
                 name = "strategy" if name == "value" else f"strategy.{name}"
-                raise ValueError(f"{self.path} is being recorded with strategy {_show(self.strategy)}; the "
-                                 f"executor attached now has a different {name} (before {_show(old)}, now "
-                                 f"{_show(new)}): one unit holds one strategy; record it with another recorder "
+                raise ValueError(f"{self.path} is being recorded with strategy {short_json(self.strategy)}; the "
+                                 f"executor attached now has a different {name} (before {short_json(old)}, now "
+                                 f"{short_json(new)}): one unit holds one strategy; record it with another recorder "
                                  f"and method name")
             if learnt is not None and self.strategy is None:
                 self._check_fingerprint_of(learnt)

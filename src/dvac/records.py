@@ -299,4 +299,10 @@ def first_difference(recorded: Any, current: Any, prefix: str = "") -> tuple[str
     return (prefix.rstrip(".") or "value"), recorded, current
 
 
-__all__ += ["file_sha256", "canonical_json", "first_difference"]
+def short_json(value: Any, width: int = 40) -> str:
+    """A JSON value as compact text, cut to ``width`` characters for a one-line message."""
+    text = json.dumps(value, separators=(",", ":"))
+    return text if len(text) <= width else text[: width - 3] + "..."
+
+
+__all__ += ["file_sha256", "canonical_json", "first_difference", "short_json"]

@@ -26,6 +26,7 @@ from dvac.records import (
     file_sha256,
     first_difference,
     package_versions,
+    short_json,
 )
 
 __all__ = [
@@ -113,9 +114,6 @@ def episode_fingerprint(
     })
 
 
-def _show(value: Any) -> str:
-    text = json.dumps(value, separators=(",", ":"))
-    return text if len(text) <= 40 else text[:37] + "..."
 
 
 _RESUME_FIELDS = {
@@ -145,7 +143,7 @@ def _check_shape(path: str | os.PathLike, records: Sequence[Any]) -> None:
     """ValueError naming the file, the line and the field of the first record a resume could not read."""
     for index, record in enumerate(records):
         if not isinstance(record, Mapping):
-            problem = f"an episode record must be a JSON object, got {type(record).__name__} {_show(record)}"
+            problem = f"an episode record must be a JSON object, got {type(record).__name__} {short_json(record)}"
         else:
             absent = [name for name in EPISODE_FIELDS if name not in record]
             wrong = [name for name, (ok, _) in _RESUME_FIELDS.items() if name in record and not ok(record[name])]
@@ -154,7 +152,7 @@ def _check_shape(path: str | os.PathLike, records: Sequence[Any]) -> None:
                     f" (and {len(absent) - 1} more: {absent[1:]})" if len(absent) > 1 else "")
             elif wrong:
                 name = wrong[0]
-                problem = f"field {name!r} must be {_RESUME_FIELDS[name][1]}, got {name}={_show(record[name])}"
+                problem = f"field {name!r} must be {_RESUME_FIELDS[name][1]}, got {name}={short_json(record[name])}"
             else:
                 continue
         lines = _record_lines(path, len(records))
@@ -184,5 +182,5 @@ def check_recorded(path: str | os.PathLike, records: Sequence[Mapping[str, Any]]
     field, old, new = first_difference(recorded, fingerprint)
     raise StaleEpisodesError(
         f"{path} holds {len(stale)} episode(s) recorded with a different {field} "
-        f"(recorded {_show(old)}, now {_show(new)}); {ways_out}"
+        f"(recorded {short_json(old)}, now {short_json(new)}); {ways_out}"
     )
