@@ -114,9 +114,11 @@ def test_cli_writes_a_config_that_dvac_loads(ramp_trace, capsys, tmp_path):
     (["--target-exec-len", "4", "--target-replans", "3"], "give exactly one of"),
     ([], "give exactly one of"),
     (["--target-exec-len", "4", "--mode", "beta"], "mode must be one of ['alpha', 'tau'], got mode='beta'"),
+    # --out is the config file's path: a directory there is named as such, not its parent
+    (["--target-exec-len", "4", "--out", "{trace}/episodes"], "out must be the path of a JSON file, got out="),
 ])
 def test_cli_errors_exit_non_zero_with_one_line(ramp_trace, capsys, argv, message):
-    assert main(["calibrate", str(ramp_trace), *argv]) == 2
+    assert main(["calibrate", str(ramp_trace), *(a.replace("{trace}", str(ramp_trace)) for a in argv)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith("dvac calibrate: error:") and message in err
 
