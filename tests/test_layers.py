@@ -99,3 +99,40 @@ def test_contract_catches_a_violation():
     assert ("torch", False) in imports
     assert _layer("dvac.bench.pipeline") == "bench" and _layer("dvac.maths") == "core"
     assert "bench" not in ALLOWED["core"] and "bench" not in ALLOWED["integrations"]
+
+
+def _import_graph() -> dict[str, set[str]]:
+    """dvac module -> the dvac modules it imports, lazily or not (a lazy import still ties the two)."""
+    modules = {_module_name(p): p for p in MODULES}
+    return {name: {t for t, _ in _file_imports(path) if t in modules and t != name}
+            for name, path in modules.items()}
+
+
+def _cycle_through(module: str, graph: dict[str, set[str]]) -> list[str] | None:
+    """An import path from ``module`` back to itself, or None."""
+    parents: dict[str, str] = {}
+    todo = [module]
+    while todo:
+        here = todo.pop()
+        for target in sorted(graph[here]):
+            if target == module:
+                path = [here]
+                while path[-1] != module:
+                    path.append(parents[path[-1]])
+                return [module, *reversed(path[:-1]), module]
+            if target not in parents:
+                parents[target] = here
+                todo.append(target)
+    return None
+
+
+@pytest.mark.parametrize("module", ["dvac.bench.runner", "dvac.bench.ray_runner", "dvac.bench.processes"])
+def test_the_runners_import_no_circle(module):
+    """make_runner knows both runners; the Ray runner and the process plumbing below it never import it back."""
+    cycle = _cycle_through(module, _import_graph())
+    assert cycle is None, " -> ".join(cycle)
+
+
+def test_the_circle_check_finds_a_lazy_circle():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert _cycle_through("a", graph) == ["a", "b", "c", "a"] and _cycle_through("d", graph) is None

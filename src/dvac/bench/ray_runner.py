@@ -43,8 +43,8 @@ from dvac.execution import parse_method
 from dvac.records import read_jsonl, write_episodes
 
 from .evaluate import UnitResult, WorkUnit, episodes_path, run_unit, unit_fingerprint
+from .processes import set_worker_threads
 from .rundir import check_recorded
-from .runner import set_worker_threads
 
 __all__ = ["RayRunner", "ray_available"]
 

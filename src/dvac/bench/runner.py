@@ -1,8 +1,11 @@
 """Pluggable runners of work units: local processes by default, any engine that can map a function.
 
 A runner takes a picklable function and a list of plain-data units and yields results as units finish.
-The evaluation code never knows which runner runs it, so a distributed engine (Ray, in a later issue)
-plugs in by implementing the same one-method interface.
+The evaluation code never knows which runner runs it, so a distributed engine plugs in by implementing
+the same one-method interface (:class:`~dvac.bench.ray_runner.RayRunner`).
+
+This module sits above :mod:`dvac.bench.ray_runner`: :func:`make_runner` knows both kinds, and the Ray
+runner never imports this module (what both need, :mod:`dvac.bench.processes`, sits below them).
 """
 
 from __future__ import annotations
@@ -15,6 +18,8 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from typing import Any, Protocol, TypeVar
+
+from .processes import set_worker_threads
 
 __all__ = ["Runner", "SerialRunner", "LocalProcessRunner", "RUNNERS", "make_runner"]
 
@@ -74,18 +79,6 @@ def _init_worker(threads: int, parent_pid: int | None = None) -> None:
     if parent_pid is not None:
         _die_with_parent(parent_pid)
     set_worker_threads(threads)
-
-
-def set_worker_threads(threads: int) -> None:
-    """One BLAS/torch thread count for a worker process (several workers on few cores: 1 avoids oversubscription)."""
-    os.environ["OMP_NUM_THREADS"] = str(threads)
-    os.environ["MKL_NUM_THREADS"] = str(threads)
-    try:
-        import torch
-
-        torch.set_num_threads(threads)
-    except ImportError:  # pragma: no cover - torch is a bench dependency
-        pass
 
 
 class LocalProcessRunner:
