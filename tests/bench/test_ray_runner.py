@@ -30,6 +30,9 @@ from dvac.bench.runner import SerialRunner  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
+CLI_S = 180
+"""A bound on a CLI command that must fail at once (it imports torch and MetaWorld, slow on a loaded machine)."""
+
 
 @pytest.fixture(scope="module")
 def ray_cluster():
@@ -157,6 +160,17 @@ def test_driver_killed_then_restarted_resumes_from_the_records(ray_cluster, chec
     _assert_same_episodes(run_dir, reference, EPISODES)
     rows = json.loads((run_dir / "summary.json").read_text())["rows"]
     assert sorted(r["method"] for r in rows) == sorted(methods) and all(r["episodes"] == EPISODES for r in rows)
+
+
+def test_an_address_with_no_cluster_fails_fast_in_one_line_naming_it(checkpoint, tmp_path):
+    # Nothing listens on port 1 of the loopback: Ray itself would retry for minutes, or fail on an
+    # authentication message that does not name the address.
+    cmd = _eval_cmd(checkpoint, tmp_path / "run", "127.0.0.1:1", ["fixed-1"])
+    done = subprocess.run([*cmd, "--no-progress"], capture_output=True, text=True, timeout=CLI_S)
+    lines = [line for line in done.stderr.splitlines() if line.strip()]
+    assert done.returncode != 0 and len(lines) == 1, done.stderr[-2000:]
+    assert "'127.0.0.1:1'" in lines[0] and "no Ray cluster answers" in lines[0], lines[0]
+    assert not _files(tmp_path / "run")
 
 
 def test_failing_units_are_named_and_the_cli_exits_non_zero(ray_cluster, checkpoint, tmp_path, capsys):

@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import socket
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -46,7 +47,7 @@ from .evaluate import UnitResult, WorkUnit, episodes_path, run_unit, unit_finger
 from .processes import set_worker_threads
 from .rundir import check_recorded
 
-__all__ = ["RayRunner", "ray_available"]
+__all__ = ["RayRunner", "ray_available", "check_reachable"]
 
 U = TypeVar("U")
 R = TypeVar("R")
@@ -57,6 +58,33 @@ def ray_available() -> bool:
     import importlib.util
 
     return importlib.util.find_spec("ray") is not None
+
+
+CONNECT_TIMEOUT_S = 10.0
+"""How long :func:`check_reachable` waits for a cluster's address to accept a connection."""
+
+
+def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise a one-line ``RuntimeError`` naming ``address`` when nothing accepts a connection there.
+
+    ``ray.init(address="HOST:PORT")`` with no cluster there retries for minutes (or fails on an unrelated
+    authentication message); a TCP connection with a timeout tells in seconds. Only ``[ray://]HOST:PORT``
+    is checked; other forms (``"auto"``, ``"local"``) are left to Ray.
+    """
+    target = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = target.rpartition(":")
+    host = host.strip("[]")  # an IPv6 literal, [::1]:6379
+    if not sep or not host or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except OSError as err:
+        why = "timed out" if isinstance(err, TimeoutError) else (err.strerror or str(err) or type(err).__name__)
+        raise RuntimeError(
+            f"no Ray cluster answers at address {address!r} ({why} within {timeout_s:g} s): start one there "
+            "(ray start --head) or give no address to start a local Ray instance"
+        ) from None
 
 
 def _remote_unit(unit: WorkUnit, threads: int) -> Iterator[tuple[str, Any]]:
@@ -168,6 +196,7 @@ class RayRunner:
                 kwargs.setdefault("include_dashboard", False)
                 ray.init(**kwargs)
             else:
+                check_reachable(self.address)
                 ray.init(address=self.address, **kwargs)
             owned = True
         try:
