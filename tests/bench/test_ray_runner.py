@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from bench.faults import HANG_S
 from dvac.records import read_jsonl
 
 pytest.importorskip("metaworld")
@@ -90,6 +91,32 @@ def _assert_same_episodes(got: Path, want: Path, per_file: int) -> None:
         seeds = [r["seed"] for r in a[name]]
         assert len(seeds) == len(set(seeds)) == per_file, name  # none lost, none written twice
         assert _outcomes(a[name]) == _outcomes(b[name]), name
+
+
+def _processes() -> dict[int, tuple[int, int, bytes]]:
+    """``pid -> (parent pid, start time, title)`` of every live process (zombies are dead)."""
+    table = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                fields = (entry / "stat").read_text().rpartition(")")[2].split()
+                title = (entry / "cmdline").read_bytes().split(b"\0")[0]
+            except OSError:
+                continue
+            if fields[0] != "Z":
+                table[int(entry.name)] = (int(fields[1]), int(fields[19]), title)
+    return table
+
+
+def _descendants(pid: int, table: dict[int, tuple[int, int, bytes]]) -> set[int]:
+    found, todo = set(), [pid]
+    while todo:
+        parent = todo.pop()
+        for child, (ppid, _, _) in table.items():
+            if ppid == parent and child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
 
 
 def _unit_workers() -> list[int]:
@@ -171,6 +198,44 @@ def test_an_address_with_no_cluster_fails_fast_in_one_line_naming_it(checkpoint,
     assert done.returncode != 0 and len(lines) == 1, done.stderr[-2000:]
     assert "'127.0.0.1:1'" in lines[0] and "no Ray cluster answers" in lines[0], lines[0]
     assert not _files(tmp_path / "run")
+
+
+def test_a_killed_driver_leaves_no_process_of_its_ray_instance_behind(tmp_path):
+    # A driver that starts its own instance (no address) is killed with SIGKILL while a task runs. Ray's
+    # agents would outlive it by a minute; the runner's watchdog kills the instance as soon as it is gone.
+    script = ("import time\nfrom dvac.bench.ray_runner import RayRunner\n"
+              "for _ in RayRunner(1).run(time.sleep, [600]):\n    pass\n")
+    proc = subprocess.Popen([sys.executable, "-c", script], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.monotonic() + HANG_S
+        while True:  # until a worker of this driver's own instance runs the task
+            table = _processes()
+            family = _descendants(proc.pid, table)
+            if any(table[pid][2] == b"ray::_remote_call" for pid in family):
+                break
+            assert proc.poll() is None, proc.stderr.read()[-2000:]
+            assert time.monotonic() < deadline, f"the Ray task did not start in {HANG_S:.0f} s"
+            time.sleep(0.1)
+        titles = {pid: table[pid][2] for pid in family}
+        watchdogs = [pid for pid in family if b"processes.py" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        assert len(watchdogs) == 1, titles
+        assert {b"ray::DashboardAgent", b"ray::RuntimeEnvAgent"} <= set(titles.values()), titles  # Ray's agents
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+    deadline = time.monotonic() + HANG_S
+    while _alive(watchdogs[0], table[watchdogs[0]][1]):  # the watchdog exits once it has killed the rest
+        assert time.monotonic() < deadline, "the watchdog is still running"
+        time.sleep(0.1)
+    left = {pid: titles[pid] for pid in family if _alive(pid, table[pid][1])}
+    assert not left, f"outlived their driver: {left}"
+
+
+def _alive(pid: int, started: int) -> bool:
+    """Whether the process ``pid`` that started at ``started`` still runs (not a zombie, not a reused pid)."""
+    now = _processes().get(pid)
+    return now is not None and now[1] == started
 
 
 def test_failing_units_are_named_and_the_cli_exits_non_zero(ray_cluster, checkpoint, tmp_path, capsys):

@@ -21,7 +21,10 @@ finish, then a ``RuntimeError`` names each failed unit and its error. Any other 
 one plain Ray task per unit (training jobs, for instance).
 
 Without an ``address`` the runner starts a local Ray instance of ``num_workers`` CPUs and shuts it down
-at the end; with one (``"auto"``, ``"HOST:PORT"``, ``"ray://..."``) it joins that cluster and leaves it up.
+at the end; if this process dies first (``kill -9``), a watchdog process kills what is left of that
+instance (:class:`~dvac.bench.processes.InstanceWatchdog`; Linux, elsewhere ``ray stop`` does it). With
+an address (``"auto"``, ``"HOST:PORT"``, ``"ray://..."``) it joins that cluster and leaves it up; an
+address where nothing answers fails within seconds (:func:`check_reachable`).
 If Ray is already initialised in this process it uses that. On a multi-node cluster the run directory and
 the checkpoints must be on a filesystem every node sees (workers read the checkpoint; only the driver
 writes results).
@@ -44,7 +47,7 @@ from dvac.execution import parse_method
 from dvac.records import read_jsonl, write_episodes
 
 from .evaluate import UnitResult, WorkUnit, episodes_path, run_unit, unit_fingerprint
-from .processes import set_worker_threads
+from .processes import InstanceWatchdog, set_worker_threads
 from .rundir import check_recorded
 
 __all__ = ["RayRunner", "ray_available", "check_reachable"]
@@ -189,12 +192,19 @@ class RayRunner:
         except ImportError as err:
             raise RuntimeError('the Ray runner needs Ray: pip install "dvac[ray]"') from err
         owned = False
+        watchdog: InstanceWatchdog | None = None
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"log_to_driver": False, **self.init_kwargs}
             if self.address is None:
                 kwargs.setdefault("num_cpus", self.num_workers or os.cpu_count() or 1)
                 kwargs.setdefault("include_dashboard", False)
-                ray.init(**kwargs)
+                watchdog = InstanceWatchdog()  # a kill -9 of this process leaves no Ray process behind
+                try:
+                    with watchdog.marking():
+                        ray.init(**kwargs)
+                except BaseException:
+                    watchdog.close()
+                    raise
             else:
                 check_reachable(self.address)
                 ray.init(address=self.address, **kwargs)
@@ -203,7 +213,11 @@ class RayRunner:
             yield ray
         finally:
             if owned:
-                ray.shutdown()
+                try:
+                    ray.shutdown()
+                finally:
+                    if watchdog is not None:
+                        watchdog.close()
 
     # -- the Runner interface ---------------------------------------------------------------------
 
