@@ -15,6 +15,7 @@ import pytest
 pytest.importorskip("metaworld")
 torch = pytest.importorskip("torch")
 
+from bench.faults import HANG_S  # noqa: E402
 from dvac.bench.envs import EnvConfig, SeededEnvBatch  # noqa: E402
 from dvac.bench.envs.process_batch import ProcessEnvBatch, make_env_batch  # noqa: E402
 from dvac.bench.evaluate import EvalConfig, WorkUnit, episodes_path, run_unit  # noqa: E402
@@ -130,7 +131,7 @@ def test_workers_die_with_a_killed_parent(tmp_path):
     assert len(pids) == 2 and all(_alive(p) for p in pids)
     proc.kill()  # SIGKILL: no atexit, no finally, no close()
     proc.wait()
-    deadline = time.time() + 10
-    while time.time() < deadline and any(_alive(p) for p in pids):
+    deadline = time.monotonic() + HANG_S  # the kernel kills them at once; this only bounds a failure
+    while time.monotonic() < deadline and any(_alive(p) for p in pids):
         time.sleep(0.05)
     assert not any(_alive(p) for p in pids), "environment workers outlived their killed parent"

@@ -1,4 +1,4 @@
-"""Processes and faults (issue 9): workers die with their parent, one writer per run directory, and a full
+"""Processes and faults: workers die with their parent, one writer per run directory, and a full
 disk or a read-only directory is one line with rc 1 and loses nothing."""
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from dvac.records import read_jsonl
 pytest.importorskip("metaworld")
 pytest.importorskip("torch")
 
+from bench.faults import HANG_S, interrupted_run, skip_unless_landed  # noqa: E402
 from bench.policies import TINY, make_checkpoint  # noqa: E402 - needs torch
 
 EPISODES = 8
@@ -61,21 +62,25 @@ def _recorded(run_dir: Path) -> int:
 def test_killing_the_parent_kills_its_workers_and_a_rerun_is_exact(checkpoint, tmp_path, sig, capsys):
     marker = f"DVAC_TEST_MARKER={uuid.uuid4().hex}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1", marker.split("=")[0]: marker.split("=")[1]}
-    run_dir = tmp_path / "run"
-    cmd = [sys.executable, "-m", "dvac.cli", *_args(checkpoint, run_dir)]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and _recorded(run_dir) < 2:
-        time.sleep(0.05)
-    workers = [pid for pid in _marked(marker) if pid != proc.pid]
-    assert len(workers) >= 2, "the 2-worker pool is not running"
-    os.kill(proc.pid, sig)  # the parent only: its workers are not signalled
-    proc.wait(timeout=30)
-    partial = _recorded(run_dir)
-    assert 2 <= partial < 2 * EPISODES, f"the kill came too late to test anything ({partial} episodes)"
+    workers: list[int] = []
 
-    deadline = time.time() + 5
-    while time.time() < deadline and _marked(marker):
+    def start(attempt: int):
+        run_dir = tmp_path / f"run{attempt}"
+        cmd = [sys.executable, "-m", "dvac.cli", *_args(checkpoint, run_dir)]
+        proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+        def kill() -> None:
+            workers[:] = [pid for pid in _marked(marker) if pid != proc.pid]
+            os.kill(proc.pid, sig)  # the parent only: its workers are not signalled
+
+        return proc, lambda: _recorded(run_dir), kill
+
+    attempt, partial, landed = interrupted_run(start, at_least=2, total=2 * EPISODES)
+    run_dir = tmp_path / f"run{attempt}"
+    if landed:
+        assert len(workers) >= 2, "the 2-worker pool was not running at the kill"
+    deadline = time.monotonic() + HANG_S  # the kernel kills them at once; this only bounds a failure
+    while time.monotonic() < deadline and _marked(marker):
         time.sleep(0.1)
     assert _marked(marker) == [], "worker processes outlived their parent"
 
@@ -86,6 +91,7 @@ def test_killing_the_parent_kills_its_workers_and_a_rerun_is_exact(checkpoint, t
     rows = json.loads((run_dir / "summary.json").read_text())["rows"]
     assert sorted(r["method"] for r in rows) == ["dvac-alpha2-L3", "fixed-2"]
     assert all(r["episodes"] == EPISODES for r in rows)
+    skip_unless_landed(landed, f"kill of the parent ({partial} of {2 * EPISODES} episodes at the kill)")
 
 
 def test_a_second_process_in_the_same_run_dir_is_refused(checkpoint, tmp_path, capsys):

@@ -11,13 +11,12 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 
-from bench.faults import HANG_S
+from bench.faults import HANG_S, interrupted_run, skip_unless_landed
 from dvac.records import read_jsonl
 
 pytest.importorskip("metaworld")
@@ -26,7 +25,7 @@ ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'dvac
 
 from dvac.bench.evaluate import WorkUnit, episodes_path, run_unit  # noqa: E402
 from dvac.bench.pipeline import evaluate_units, write_eval_manifest  # noqa: E402
-from dvac.bench.ray_runner import RayRunner  # noqa: E402
+from dvac.bench.ray_runner import LOCAL_SYSTEM_CONFIG, RayRunner  # noqa: E402
 from dvac.bench.runner import SerialRunner  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -37,10 +36,16 @@ CLI_S = 180
 
 @pytest.fixture(scope="module")
 def ray_cluster():
-    """A local Ray instance for the module; yields its address (for drivers in other processes)."""
+    """A local Ray instance for the module; yields its address (for drivers in other processes).
+
+    With the runner's settings of a local instance: Ray's default health checks declare a raylet dead
+    after 5 missed checks 3 s apart, which a loaded machine can starve it into; the driver then waits
+    for ever (until a SIGTERM, which Ray turns into ``SystemExit: 1`` inside ``ray.wait``).
+    """
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
-        ctx = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        ctx = ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
+                       _system_config=dict(LOCAL_SYSTEM_CONFIG))
     except Exception as err:  # noqa: BLE001 - any failure to start is a reason to skip, stated
         pytest.skip(f"Ray cannot start on this machine: {err!r}")
     try:
@@ -120,43 +125,47 @@ def _descendants(pid: int, table: dict[int, tuple[int, int, bytes]]) -> set[int]
 
 
 def _unit_workers() -> list[int]:
-    """PIDs of Ray workers running an evaluation unit now (Ray titles a busy worker ray::<function>)."""
-    pids = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                title = (entry / "cmdline").read_bytes().split(b"\0")[0]
-            except OSError:
-                continue
-            if title.startswith(b"ray::_remote_unit"):
-                pids.append(int(entry.name))
-    return pids
+    """PIDs of this module's Ray workers running an evaluation unit now (Ray titles a busy worker
+    ray::<function>); only those under this process's raylet, as other Ray instances may be running here."""
+    table = _processes()
+    mine = _descendants(os.getpid(), table)
+    return [pid for pid in mine if table[pid][2].startswith(b"ray::_remote_unit")]
+
+
+class _KillsItsWorker(RayRunner):
+    """Kills the worker running the unit from the driver, right after the driver wrote episode ``at``.
+
+    The task may run at most one item ahead of the driver (Ray's generator backpressure), so at the kill
+    it is still running with most of its episodes to go: the kill lands mid-unit on any machine.
+    """
+
+    def __init__(self, at: int, **kwargs):
+        super().__init__(**kwargs)
+        self.at = at
+        self.killed: list[tuple[int, int]] = []  # (pid, episodes on disk at the kill)
+
+    def _options(self):
+        return {**super()._options(), "_generator_backpressure_num_objects": 1}
+
+    def _write(self, unit, part, records, recorded):
+        super()._write(unit, part, records, recorded)
+        on_disk = len(recorded[self._path(unit)])
+        if not self.killed and on_disk >= self.at:
+            busy = _unit_workers()
+            assert len(busy) == 1, f"expected the one worker running the unit, found {busy}"
+            os.kill(busy[0], signal.SIGKILL)
+            self.killed.append((busy[0], on_disk))
 
 
 def test_worker_killed_mid_unit_is_retried_nothing_lost_or_doubled(ray_cluster, checkpoint, tmp_path):
     # One unit of 6 rounds of 4 episodes: the kill lands after some of its episodes reached the driver, so
-    # the retried task delivers those again and the driver must not write them twice.
+    # the retried task runs the unit again and the driver must not write the episodes it has twice.
     reference = tmp_path / "reference"
     evaluate_units(_units(reference, checkpoint, ["fixed-2"], 24), SerialRunner(), progress=False)
     run_dir = tmp_path / "ray"
-    killed: list[tuple[int, int]] = []  # (pid, episodes on disk at the kill)
-
-    def kill_one_worker() -> None:
-        deadline = time.time() + 120
-        while time.time() < deadline:
-            busy = _unit_workers()
-            on_disk = sum(map(len, _files(run_dir).values()))
-            if busy and 4 <= on_disk < 24:
-                os.kill(busy[0], signal.SIGKILL)
-                killed.append((busy[0], on_disk))
-                return
-            time.sleep(0.01)
-
-    killer = threading.Thread(target=kill_one_worker)
-    killer.start()
-    evaluate_units(_units(run_dir, checkpoint, ["fixed-2"], 24), RayRunner(max_retries=3), progress=False)
-    killer.join()
-    assert killed, "the kill never landed mid-unit: the fault was never injected"
+    runner = _KillsItsWorker(at=4, max_retries=3)
+    evaluate_units(_units(run_dir, checkpoint, ["fixed-2"], 24), runner, progress=False)
+    assert len(runner.killed) == 1 and 4 <= runner.killed[0][1] < 24, runner.killed  # mid-unit
     _assert_same_episodes(run_dir, reference, 24)
 
 
@@ -169,24 +178,26 @@ def _eval_cmd(checkpoint: Path, run_dir: Path, address: str, methods) -> list[st
 
 def test_driver_killed_then_restarted_resumes_from_the_records(ray_cluster, checkpoint, reference, tmp_path):
     methods = METHODS
-    run_dir = tmp_path / "ray"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen(_eval_cmd(checkpoint, run_dir, ray_cluster, methods), env=env,
-                            start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None and sum(map(len, _files(run_dir).values())) < 4:
-        time.sleep(0.05)  # until some, but not all, episodes are on disk
-    os.killpg(proc.pid, signal.SIGKILL)  # the driver, without warning (its workers belong to the cluster)
-    proc.wait()
-    partial = sum(len(v) for v in _files(run_dir).values())
-    assert 4 <= partial < len(methods) * EPISODES, f"the kill came too late to test anything ({partial} episodes recorded)"
+
+    def start(attempt: int):
+        run_dir = tmp_path / f"ray{attempt}"
+        proc = subprocess.Popen(_eval_cmd(checkpoint, run_dir, ray_cluster, methods), env=env,
+                                start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # the driver, without warning (its workers belong to the cluster)
+        return proc, lambda: sum(map(len, _files(run_dir).values())), lambda: os.killpg(proc.pid, signal.SIGKILL)
+
+    total = len(methods) * EPISODES
+    attempt, partial, landed = interrupted_run(start, at_least=4, total=total)
+    run_dir = tmp_path / f"ray{attempt}"
 
     done = subprocess.run(_eval_cmd(checkpoint, run_dir, ray_cluster, methods), env=env, capture_output=True,
-                          text=True, timeout=180)
+                          text=True, timeout=HANG_S)
     assert done.returncode == 0, done.stderr[-2000:]
     _assert_same_episodes(run_dir, reference, EPISODES)
     rows = json.loads((run_dir / "summary.json").read_text())["rows"]
     assert sorted(r["method"] for r in rows) == sorted(methods) and all(r["episodes"] == EPISODES for r in rows)
+    skip_unless_landed(landed, f"resume after a killed Ray driver ({partial} of {total} episodes at the kill)")
 
 
 def test_an_address_with_no_cluster_fails_fast_in_one_line_naming_it(checkpoint, tmp_path):

@@ -63,6 +63,16 @@ def ray_available() -> bool:
     return importlib.util.find_spec("ray") is not None
 
 
+LOCAL_SYSTEM_CONFIG = {
+    "health_check_period_ms": 5_000,
+    "health_check_timeout_ms": 30_000,
+    "health_check_failure_threshold": 20,
+}
+"""Ray settings of a local instance the runner starts: its one node is declared dead only after minutes of
+missed health checks. Ray's defaults (3 s period, 10 s timeout, 5 misses) suit a cluster, where work moves
+to another node; on one node whose cores other work keeps busy, a raylet starved for a few seconds would be
+declared dead and the run would stop with nothing to move to."""
+
 CONNECT_TIMEOUT_S = 10.0
 """How long :func:`check_reachable` waits for a cluster's address to accept a connection."""
 
@@ -198,6 +208,7 @@ class RayRunner:
             if self.address is None:
                 kwargs.setdefault("num_cpus", self.num_workers or os.cpu_count() or 1)
                 kwargs.setdefault("include_dashboard", False)
+                kwargs.setdefault("_system_config", dict(LOCAL_SYSTEM_CONFIG))
                 watchdog = InstanceWatchdog()  # a kill -9 of this process leaves no Ray process behind
                 try:
                     with watchdog.marking():
