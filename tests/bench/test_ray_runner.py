@@ -38,9 +38,10 @@ CLI_S = 180
 def ray_cluster():
     """A local Ray instance for the module; yields its address (for drivers in other processes).
 
-    With the runner's settings of a local instance: Ray's default health checks declare a raylet dead
-    after 5 missed checks 3 s apart, which a loaded machine can starve it into; the driver then waits
-    for ever (until a SIGTERM, which Ray turns into ``SystemExit: 1`` inside ``ray.wait``).
+    With the runner's settings of a local instance (LOCAL_SYSTEM_CONFIG). Ray's defaults start workers
+    at niceness 15, so beside other work each gets ~3 % of a core and the module crawls until an outer
+    timeout's SIGTERM, which Ray turns into ``SystemExit: 1`` inside ``ray.wait``; and they declare a
+    starved raylet dead after 5 missed health checks 3 s apart, after which the driver waits for ever.
     """
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
@@ -241,6 +242,15 @@ def test_a_killed_driver_leaves_no_process_of_its_ray_instance_behind(tmp_path):
         time.sleep(0.1)
     left = {pid: titles[pid] for pid in family if _alive(pid, table[pid][1])}
     assert not left, f"outlived their driver: {left}"
+
+
+def test_a_local_instance_runs_its_workers_at_the_driver_s_priority():
+    # os.nice(0) returns the niceness of the process it runs in: here, the Ray worker's.
+    script = "import os\nfrom dvac.bench.ray_runner import RayRunner\nprint(dict(RayRunner(1).run(os.nice, [0])))\n"
+    done = subprocess.run([sys.executable, "-c", script], env={**os.environ, "OMP_NUM_THREADS": "1"},
+                          capture_output=True, text=True, timeout=CLI_S)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split()[-2:] == ["{0:", f"{os.nice(0)}}}"], done.stdout
 
 
 def _alive(pid: int, started: int) -> bool:

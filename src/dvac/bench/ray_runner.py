@@ -64,14 +64,19 @@ def ray_available() -> bool:
 
 
 LOCAL_SYSTEM_CONFIG = {
+    "worker_niceness": 0,
     "health_check_period_ms": 5_000,
     "health_check_timeout_ms": 30_000,
     "health_check_failure_threshold": 20,
 }
-"""Ray settings of a local instance the runner starts: its one node is declared dead only after minutes of
-missed health checks. Ray's defaults (3 s period, 10 s timeout, 5 misses) suit a cluster, where work moves
-to another node; on one node whose cores other work keeps busy, a raylet starved for a few seconds would be
-declared dead and the run would stop with nothing to move to."""
+"""Ray settings of a local instance the runner starts, for a machine that other work keeps busy.
+
+Workers at the driver's priority: Ray starts them at niceness 15, so that on a machine of its own they
+never slow its raylet; beside other programs at niceness 0 they get about 3 % of a core each (a test
+file that takes 4 min took over 20 beside two busy loops), where the local runner's workers get their
+share. And the one node is declared dead only after minutes of missed health checks: Ray's defaults
+(3 s period, 10 s timeout, 5 misses) suit a cluster, where work moves to another node; here a raylet
+starved for a while would be declared dead, with nothing to move the work to."""
 
 CONNECT_TIMEOUT_S = 10.0
 """How long :func:`check_reachable` waits for a cluster's address to accept a connection."""
