@@ -169,7 +169,6 @@ def _package_graph() -> dict[str, set[str]]:
 # Circles that are being broken on other branches. Each entry must still be a circle (a stale one fails
 # test_pending_circles_still_exist), so the list empties as those changes land.
 PENDING_CIRCLES = [
-    ["dvac.bench.ray_runner", "dvac.bench.runner"],
 ]
 
 

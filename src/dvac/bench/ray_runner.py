@@ -21,7 +21,10 @@ finish, then a ``RuntimeError`` names each failed unit and its error. Any other 
 one plain Ray task per unit (training jobs, for instance).
 
 Without an ``address`` the runner starts a local Ray instance of ``num_workers`` CPUs and shuts it down
-at the end; with one (``"auto"``, ``"HOST:PORT"``, ``"ray://..."``) it joins that cluster and leaves it up.
+at the end; if this process dies first (``kill -9``), a watchdog process kills what is left of that
+instance (:class:`~dvac.bench.processes.InstanceWatchdog`; Linux, elsewhere ``ray stop`` does it). With
+an address (``"auto"``, ``"HOST:PORT"``, ``"ray://..."``) it joins that cluster and leaves it up; an
+address where nothing answers fails within seconds (:func:`check_reachable`).
 If Ray is already initialised in this process it uses that. On a multi-node cluster the run directory and
 the checkpoints must be on a filesystem every node sees (workers read the checkpoint; only the driver
 writes results).
@@ -32,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import socket
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
@@ -43,9 +47,9 @@ from dvac.records import read_jsonl, write_episodes
 
 from .evaluate import UnitResult, WorkUnit, run_unit, unit_fingerprint
 from .fingerprint import check_recorded
-from .runner import set_worker_threads
+from .processes import InstanceWatchdog, set_worker_threads
 
-__all__ = ["RayRunner", "ray_available"]
+__all__ = ["RayRunner", "ray_available", "check_reachable"]
 
 U = TypeVar("U")
 R = TypeVar("R")
@@ -56,6 +60,48 @@ def ray_available() -> bool:
     import importlib.util
 
     return importlib.util.find_spec("ray") is not None
+
+
+LOCAL_SYSTEM_CONFIG = {
+    "worker_niceness": 0,
+    "health_check_period_ms": 5_000,
+    "health_check_timeout_ms": 30_000,
+    "health_check_failure_threshold": 20,
+}
+"""Ray settings of a local instance the runner starts, for a machine that other work keeps busy.
+
+Workers at the driver's priority: Ray starts them at niceness 15, so that on a machine of its own they
+never slow its raylet; beside other programs at niceness 0 they get about 3 % of a core each (a test
+file that takes 4 min took over 20 beside two busy loops), where the local runner's workers get their
+share. And the one node is declared dead only after minutes of missed health checks: Ray's defaults
+(3 s period, 10 s timeout, 5 misses) suit a cluster, where work moves to another node; here a raylet
+starved for a while would be declared dead, with nothing to move the work to."""
+
+CONNECT_TIMEOUT_S = 10.0
+"""How long :func:`check_reachable` waits for a cluster's address to accept a connection."""
+
+
+def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise a one-line ``RuntimeError`` naming ``address`` when nothing accepts a connection there.
+
+    ``ray.init(address="HOST:PORT")`` with no cluster there retries for minutes (or fails on an unrelated
+    authentication message); a TCP connection with a timeout tells in seconds. Only ``[ray://]HOST:PORT``
+    is checked; other forms (``"auto"``, ``"local"``) are left to Ray.
+    """
+    target = address[len("ray://"):] if address.startswith("ray://") else address
+    host, sep, port = target.rpartition(":")
+    host = host.strip("[]")  # an IPv6 literal, [::1]:6379
+    if not sep or not host or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except OSError as err:
+        why = "timed out" if isinstance(err, TimeoutError) else (err.strerror or str(err) or type(err).__name__)
+        raise RuntimeError(
+            f"no Ray cluster answers at address {address!r} ({why} within {timeout_s:g} s): start one there "
+            "(ray start --head) or give no address to start a local Ray instance"
+        ) from None
 
 
 def _remote_unit(unit: WorkUnit, threads: int) -> Iterator[tuple[str, Any]]:
@@ -149,6 +195,8 @@ class RayRunner:
             None if seeds_per_task is None else require_int("seeds_per_task", seeds_per_task, low=1)
         )
         self.init_kwargs = dict(init_kwargs or {})
+        if address is not None and address != "auto":
+            check_reachable(address)  # when the runner is made, before a command writes anything
 
     # -- the Ray session --------------------------------------------------------------------------
 
@@ -160,20 +208,33 @@ class RayRunner:
         except ImportError as err:
             raise RuntimeError('the Ray runner needs Ray: pip install "dvac[ray]"') from err
         owned = False
+        watchdog: InstanceWatchdog | None = None
         if not ray.is_initialized():
             kwargs: dict[str, Any] = {"log_to_driver": False, **self.init_kwargs}
             if self.address is None:
                 kwargs.setdefault("num_cpus", self.num_workers or os.cpu_count() or 1)
                 kwargs.setdefault("include_dashboard", False)
-                ray.init(**kwargs)
+                kwargs.setdefault("_system_config", dict(LOCAL_SYSTEM_CONFIG))
+                watchdog = InstanceWatchdog()  # a kill -9 of this process leaves no Ray process behind
+                try:
+                    with watchdog.marking():
+                        ray.init(**kwargs)
+                except BaseException:
+                    watchdog.close()
+                    raise
             else:
+                check_reachable(self.address)
                 ray.init(address=self.address, **kwargs)
             owned = True
         try:
             yield ray
         finally:
             if owned:
-                ray.shutdown()
+                try:
+                    ray.shutdown()
+                finally:
+                    if watchdog is not None:
+                        watchdog.close()
 
     # -- the Runner interface ---------------------------------------------------------------------
 
@@ -212,7 +273,7 @@ class RayRunner:
         errors: list[tuple[Any, str]] = []
         for i, unit in enumerate(units):
             try:  # what run_unit checks first (stale episodes, a missing checkpoint) fails this unit only
-                path = self._path(unit)
+                path = unit.path
                 if path not in recorded:
                     records = read_jsonl(path)
                     check_recorded(path, records, unit_fingerprint(unit))
@@ -244,15 +305,10 @@ class RayRunner:
                 stats[i][2] += payload.inference_time_s
             remaining[i] -= 1
             if remaining[i] == 0 and i not in failed:
-                yield unit, self._result(unit, recorded[self._path(unit)], stats[i])
+                yield unit, self._result(unit, recorded[unit.path], stats[i])
         _raise_failures(errors)
 
     # -- helpers ----------------------------------------------------------------------------------
-
-    @staticmethod
-    def _path(unit: WorkUnit) -> Path:
-        """The unit's episode file, named as :func:`run_unit` names it (canonical task and method names)."""
-        return unit.path
 
     def _write(
         self, unit: WorkUnit, part: WorkUnit, records: list[dict[str, Any]],
@@ -263,7 +319,7 @@ class RayRunner:
         A task that Ray reran after its worker died yields its episodes again: those already on disk
         are skipped here, so nothing is counted twice.
         """
-        path = self._path(unit)
+        path = unit.path
         on_disk = recorded[path]
         wanted = set(part.seeds)
         new = [rec for rec in records if int(rec["seed"]) in wanted and int(rec["seed"]) not in on_disk]
