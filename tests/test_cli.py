@@ -257,7 +257,8 @@ def test_eval_checks_every_argument_before_any_work(tiny_checkpoint, tmp_path, c
     (["--train-steps", "0"], "train_steps"), (["--demos", "0"], "demos"),
     (["--methods", "fixed-4", "dvac-alpha2-L12"], "dvac-alpha2-L12 (its tail L=12 needs 2 <= L <= num_steps=6)"),
     # a latency says which of the preset's methods it excludes, before any data is collected
-    (["--latency-steps", "1"], "2 method(s) cannot run with chunk size H=16, num_steps=6, latency_steps=1: fixed-16"),
+    (["--latency-steps", "1"], "3 method(s) cannot run with chunk size H=16, num_steps=6, latency_steps=1: fixed-16"),
+    (["--latency-steps", "1"], "oracle-hindsight-h16-k1 (the hindsight oracle does not simulate inference delay"),
 ])
 def test_bench_checks_its_arguments_before_any_work(tmp_path, capsys, extra, message):
     run_dir = tmp_path / "run"
@@ -303,6 +304,7 @@ def test_bench_reduced_budgets_are_recorded(tmp_path):
     config = json.loads((run_dir / "run.json").read_text())["config"]
     assert config["demos_per_task"] == 2 and config["train"]["steps"] == 15 and config["episodes"] == 1
     assert config["train"]["batch_size"] == 32  # the preset's other training overrides are kept
+    assert config["train"]["warmup_steps"] == 1  # shortened with the run, as `dvac train --steps` does
     meta = json.loads(next((run_dir / "data").rglob("meta.json")).read_text())
     assert meta["request"]["num_episodes"] == 2 and meta["counts"]["episodes_kept"] == 2
 
@@ -316,3 +318,13 @@ def test_methods_help_names_every_registered_family(helptext, command):
     text = helptext([command])
     for family in FAMILIES:
         assert re.sub(r"\s+", " ", family.syntax) in text, family.kind
+
+
+def test_a_training_recipe_that_cannot_run_is_refused_before_any_work(tmp_path):
+    from dvac.bench.pipeline import run_bench
+    from dvac.bench.presets import get_preset
+
+    preset = get_preset("smoke").with_overrides(train={"steps": 10, "warmup_steps": 50})
+    with pytest.raises(ValueError, match="warmup_steps must be <= steps=10, got warmup_steps=50"):
+        run_bench(preset, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()  # not after collecting the demonstrations

@@ -181,12 +181,16 @@ def check_methods(methods: Sequence[str], *, chunk_size: int, num_steps: int, la
 
 
 def _check_preset(preset: BenchPreset) -> None:
-    """Every check of a benchmark run that needs no data or checkpoint: cases, methods, H, M and latency."""
+    """Every check of a benchmark run that needs no data or checkpoint: cases, the training recipe, methods
+    against H, M and the latency."""
     from .envs import EnvConfig
     from .policy.config import PolicyConfig
+    from .train.config import TrainConfig
 
     for task, condition in preset.cases:
         EnvConfig(task=task, condition=condition, max_episode_steps=preset.max_episode_steps)
+    for seed in preset.train_seeds:  # the recipe of every training job (e.g. warmup_steps <= steps)
+        TrainConfig.preset(preset.train_preset, **{**preset.train, "seed": seed})
     chunk_size = int(preset.policy.get("chunk_size", PolicyConfig.chunk_size))
     check_methods(preset.methods, chunk_size=chunk_size, num_steps=preset.num_steps,
                   latency_steps=preset.latency_steps)
