@@ -304,7 +304,7 @@ def test_bench_reduced_budgets_are_recorded(tmp_path):
     config = json.loads((run_dir / "run.json").read_text())["config"]
     assert config["demos_per_task"] == 2 and config["train"]["steps"] == 15 and config["episodes"] == 1
     assert config["train"]["batch_size"] == 32  # the preset's other training overrides are kept
-    assert config["train"]["warmup_steps"] == 1  # shortened with the run, as `dvac train --steps` does
+    assert config["train"]["warmup_steps"] == 10  # the preset's (it fits within the 15 steps)
     meta = json.loads(next((run_dir / "data").rglob("meta.json")).read_text())
     assert meta["request"]["num_episodes"] == 2 and meta["counts"]["episodes_kept"] == 2
 

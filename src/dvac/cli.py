@@ -243,7 +243,6 @@ def _train(cmd: Train) -> None:
     from .bench.pipeline import check_writable
     from .bench.policy import PolicyConfig
     from .bench.train import TRAIN_PRESETS, TrainConfig, train
-    from .bench.train.config import shortened_warmup
 
     if not cmd.data:
         raise ValueError("data must name at least one dataset directory")
@@ -251,8 +250,7 @@ def _train(cmd: Train) -> None:
         raise ValueError(f"preset must be one of {sorted(TRAIN_PRESETS)}, got preset={cmd.preset!r}")
     overrides: dict[str, Any] = {"seed": cmd.seed}
     if cmd.steps is not None:  # a shorter run gets a proportionally shorter warmup
-        overrides.update(steps=cmd.steps, warmup_steps=shortened_warmup(TRAIN_PRESETS[cmd.preset].warmup_steps,
-                                                                        cmd.steps))
+        overrides.update(steps=cmd.steps, warmup_steps=min(TRAIN_PRESETS[cmd.preset].warmup_steps, cmd.steps // 10))
     if cmd.warmup_steps is not None:
         overrides["warmup_steps"] = cmd.warmup_steps
     train_config = TrainConfig.preset(cmd.preset, **overrides)  # bad numbers fail before any work
@@ -288,14 +286,14 @@ def _bench(cmd: Bench) -> None:
     from .bench.pipeline import run_bench
     from .bench.presets import get_preset
     from .bench.runner import make_runner
-    from .bench.train.config import TRAIN_PRESETS, shortened_warmup
+    from .bench.train.config import TRAIN_PRESETS
 
     preset = get_preset(cmd.preset).with_cases(cmd.tasks, cmd.conditions)  # unknown names: refused now
     train = None
-    if cmd.train_steps is not None:  # a shorter run gets a proportionally shorter warmup, as `dvac train`'s
+    if cmd.train_steps is not None:  # the preset's recipe on fewer steps: its warmup, capped at the steps
         steps = require_int("train_steps", cmd.train_steps, low=1)
         warmup = preset.train.get("warmup_steps", TRAIN_PRESETS[preset.train_preset].warmup_steps)
-        train = {**preset.train, "steps": steps, "warmup_steps": shortened_warmup(warmup, steps)}
+        train = {**preset.train, "steps": steps, "warmup_steps": min(warmup, steps)}
     preset = preset.with_overrides(episodes=cmd.episodes, latency_steps=cmd.latency_steps, demos_per_task=cmd.demos,
                                    methods=None if cmd.methods is None else tuple(cmd.methods), train=train)
     run_dir = cmd.run_dir or Path("runs") / preset.name

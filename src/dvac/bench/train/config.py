@@ -113,11 +113,6 @@ class TrainConfig:
         return replace(TRAIN_PRESETS[name], **overrides)
 
 
-def shortened_warmup(warmup_steps: int, steps: int) -> int:
-    """The warmup of a run shortened to ``steps``: at most a tenth of it, never more than the original's."""
-    return min(warmup_steps, steps // 10)
-
-
 TRAIN_PRESETS: dict[str, TrainConfig] = {
     # Seconds: checks that the pipeline runs end to end; the policy is not usable.
     "smoke": TrainConfig(steps=50, batch_size=32, warmup_steps=5, log_every=10),
