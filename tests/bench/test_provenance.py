@@ -1,4 +1,4 @@
-"""Stale episodes are never reused: fingerprints, --redo, planned seeds, and a checkpoint's own task (issue 9)."""
+"""Stale episodes are never reused: fingerprints, --redo, planned seeds, and a checkpoint's own task."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Bitwise reproducibility at the default model size (1.03M parameters; issue 9, item 14).
+"""Bitwise reproducibility at the default model size (1.03M parameters).
 
 A forward pass's float32 rounding depends on its batch size: the same rows at B = 1..5 and at B = 8
 differ by up to ~5e-7. Evaluation therefore runs every policy call on blocks of exactly 8 rows

@@ -29,7 +29,7 @@ PEER_METHODS = (
     "disagree-eps0.1", "disagree-eps0.3", "disagree-s4-eps0.1", "disagree-s4-eps0.3",
     "dvac-alpha2-hyst2", "dvac-alpha2-smooth3", "dvac-q0.9", "dvac-z2", "dvac-alpha2-grip", "dvac-alpha2-nogrip",
 )
-"""The single-sample peers of DVAC (see :mod:`dvac.execution.peers`): one sample per query, no extra NFE."""
+"""The single-sample peers of DVAC (families in :data:`dvac.execution.registry.FAMILIES`): no extra NFE."""
 
 SAMPLING_PEER_METHODS = (
     "spread-S4-tau0.01", "spread-S4-alpha2", "spread-S4-elbow", "bid-N4-n4", "bid-N4-n4-fwd",

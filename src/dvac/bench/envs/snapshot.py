@@ -1,5 +1,5 @@
 """Simulator snapshots of a :class:`~dvac.bench.envs.MetaWorldEnv`: everything a restored env needs to
-continue bit-identically (used by the hindsight oracle's look-ahead, :mod:`dvac.bench.hindsight`).
+continue bit-identically (used by the hindsight oracle's look-ahead, :class:`dvac.execution.oracle.HindsightOracle`, through :mod:`dvac.bench.hindsight`).
 
 A snapshot holds
 
