@@ -20,7 +20,7 @@ lint: setup
 	$(BIN)/ruff check src tests benchmarks
 
 unit: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=15
 
 test: lint unit  ## setup, lint, then the whole test suite
 
