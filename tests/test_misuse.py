@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import pickle
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -23,7 +24,9 @@ class Policy:
 
     def predict_chunk(self, obs):
         b = len(obs)
-        return dvac.ChunkOutput(actions=np.zeros((b, 4, 1)), variance=np.tile(np.arange(4.0), (b, 1)), nfe=self.nfe)
+        # duck-typed like a user's own output class (dvac.ChunkOutput itself refuses a bad nfe when made)
+        return SimpleNamespace(actions=np.zeros((b, 4, 1)), variance=np.tile(np.arange(4.0), (b, 1)), estimates=None,
+                               nfe=self.nfe, samples=None, sample_variances=None)
 
 
 def full_rule(num_envs=3, horizon=4, window=2, seed=0):
@@ -217,3 +220,9 @@ def test_an_empty_batch_on_a_full_rule_leaves_its_steady_state_alone():
     v = np.random.default_rng(9).lognormal(size=(3, 4))
     np.testing.assert_array_equal(rule.decide(v), twin.decide(v))
     np.testing.assert_array_equal(rule._window, twin._window)
+
+
+@pytest.mark.parametrize("nfe", [-1, 2.5, True, None])
+def test_a_chunk_output_refuses_a_cost_that_is_no_count(nfe):
+    with pytest.raises(ValueError, match=r"nfe must be an integer >= 0 .* got nfe="):
+        dvac.ChunkOutput(actions=np.zeros((1, 4, 2)), nfe=nfe)

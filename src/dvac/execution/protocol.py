@@ -35,6 +35,11 @@ class ChunkOutput:
     sample_variances: Any | None = None
     """V(k) of every sample, (b, S, H), normalized space (``[:, 0]`` is ``variance``); optional."""
 
+    def __post_init__(self) -> None:
+        # A cost is counted, never negative: a wrong nfe would silently shift every NFE-axis comparison.
+        if isinstance(self.nfe, bool) or not isinstance(self.nfe, int | np.integer) or self.nfe < 0:
+            raise ValueError(f"nfe must be an integer >= 0 (network evaluations per environment), got nfe={self.nfe!r}")
+
 
 @runtime_checkable
 class ChunkPolicy(Protocol):
