@@ -152,7 +152,7 @@ class _KillsItsWorker(RayRunner):
 
     def _write(self, unit, part, records, recorded):
         super()._write(unit, part, records, recorded)
-        on_disk = len(recorded[self._path(unit)])
+        on_disk = len(recorded[unit.path])
         if not self.killed and on_disk >= self.at:
             busy = _unit_workers()
             assert len(busy) == 1, f"expected the one worker running the unit, found {busy}"
@@ -264,12 +264,16 @@ def _alive(pid: int, started: int) -> bool:
 def test_failing_units_are_named_and_the_cli_exits_non_zero(ray_cluster, checkpoint, tmp_path, capsys):
     import shutil
 
+    import numpy as np
+    from safetensors.numpy import save_file
+
     from dvac.cli import main
 
-    # Weights that pass every check before the run (config, hash) but cannot be loaded inside the tasks.
+    # Weights that pass every check before the run (config, a readable safetensors header, hash) but are not
+    # this model's tensors, so they cannot be loaded inside the tasks.
     broken = tmp_path / "broken"
     shutil.copytree(checkpoint, broken)
-    (broken / "model.safetensors").write_bytes(b"not a safetensors file")
+    save_file({"not_a_weight": np.zeros(3, dtype=np.float32)}, str(broken / "model.safetensors"))
     argv = _eval_cmd(broken, tmp_path / "run", ray_cluster, ["fixed-1", "fixed-2"])[3:]
     assert main(argv) != 0
     err = capsys.readouterr().err
