@@ -33,6 +33,7 @@ __all__ = [
     "FINGERPRINT_VERSION",
     "StaleEpisodesError",
     "checkpoint_document",
+    "check_checkpoint",
     "weights_sha256",
     "episode_fingerprint",
     "check_recorded",
@@ -65,13 +66,34 @@ def checkpoint_document(checkpoint: str | os.PathLike) -> dict[str, Any]:
 _HASHES: dict[tuple[str, int, int], str] = {}
 
 
-def weights_sha256(checkpoint: str | os.PathLike) -> str:
-    """SHA-256 of ``model.safetensors``, computed once per file state (path, size, mtime) and process."""
+def _weights(checkpoint: str | os.PathLike) -> tuple[Path, os.stat_result]:
+    """The checkpoint's ``model.safetensors`` and its stat; FileNotFoundError naming it when it is missing."""
     path = Path(checkpoint) / "model.safetensors"
     try:
-        stat = path.stat()
+        return path, path.stat()
     except FileNotFoundError:
         raise FileNotFoundError(f"checkpoint {str(checkpoint)!r} has no weights (expected {path})") from None
+
+
+def check_checkpoint(checkpoint: str | os.PathLike) -> dict[str, Any]:
+    """The checkpoint's config document, once its weights file has been opened and its tensors listed (no
+    torch): a corrupt checkpoint is refused before a run writes anything, not in a worker after the plan."""
+    from safetensors import safe_open
+
+    document = checkpoint_document(checkpoint)
+    path, _ = _weights(checkpoint)
+    try:
+        with safe_open(str(path), framework="np") as handle:
+            if not list(handle.keys()):
+                raise ValueError("no tensors")
+    except Exception as err:  # safetensors raises its own error type for a corrupt header
+        raise ValueError(f"corrupt checkpoint weights {path}: {err}") from err
+    return document
+
+
+def weights_sha256(checkpoint: str | os.PathLike) -> str:
+    """SHA-256 of ``model.safetensors``, computed once per file state (path, size, mtime) and process."""
+    path, stat = _weights(checkpoint)
     key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
     if key not in _HASHES:
         _HASHES[key] = file_sha256(path)

@@ -31,7 +31,7 @@ from dvac.records import package_versions, read_jsonl
 from dvac.rundir import PlannedUnit, check_kind, lock_run_dir, write_plan, write_summary
 
 from .evaluate import EvalConfig, WorkUnit, run_unit
-from .fingerprint import check_recorded, checkpoint_document
+from .fingerprint import check_checkpoint, check_recorded
 from .presets import PRESETS, BenchPreset, get_preset
 from .progress import EpisodeProgress
 from .runner import Runner, make_runner
@@ -357,24 +357,6 @@ def write_run_manifest(
     )
 
 
-def _check_checkpoint(checkpoint: Path) -> dict[str, Any]:
-    """The checkpoint's config document, once its weights file has been opened and its tensors listed: a
-    corrupt checkpoint is refused before anything is written, not in a worker after the plan."""
-    from safetensors import safe_open
-
-    document = checkpoint_document(checkpoint)
-    weights = checkpoint / "model.safetensors"
-    if not weights.is_file():
-        raise FileNotFoundError(f"checkpoint {str(checkpoint)!r} has no weights (expected {weights})")
-    try:
-        with safe_open(str(weights), framework="np") as handle:
-            if not list(handle.keys()):
-                raise ValueError("no tensors")
-    except Exception as err:  # safetensors raises its own error type for a corrupt header
-        raise ValueError(f"corrupt checkpoint weights {weights}: {err}") from err
-    return document
-
-
 def plan_eval(
     run_dir: str | os.PathLike,
     checkpoint: str | os.PathLike,
@@ -404,7 +386,7 @@ def plan_eval(
     for method in methods:  # a misspelt method is refused before the checkpoint is read
         parse_method(method)
     checkpoint = Path(checkpoint)
-    document = _check_checkpoint(checkpoint)
+    document = check_checkpoint(checkpoint)
     horizon = int(document["policy_config"].get("chunk_size", 0))
     specs = check_methods(methods, chunk_size=horizon, num_steps=num_steps, latency_steps=latency_steps)
     trained = document.get("tasks")
