@@ -13,8 +13,12 @@ calls: what the column can resolve) and the time ratio (target <= 1.02 with the 
 measures (NumPy, tracemalloc) the peak bytes the capture holds beyond the plain loop, against
 L*B*H*D values.
 
-Run: ``python benchmarks/overhead.py [--repeats 300]``. On a shared machine the numbers are contaminated:
-compare the columns of one run only.
+``--compare-ref REV`` also times the capture and decision of an earlier commit (``src/dvac/sampler.py`` and
+``src/dvac/rule.py`` as git holds them at REV, loaded beside today's modules) in the same rotation, so the
+before and after columns come from one run on one machine, and checks that both return the same bits.
+
+Run: ``python benchmarks/overhead.py [--repeats 300] [--compare-ref REV]``. On a shared machine the numbers
+are contaminated: compare the columns of one run only.
 """
 
 from __future__ import annotations
@@ -27,9 +31,14 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402  (after the thread settings, which must precede NumPy's import)
+import importlib.util  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
 import time  # noqa: E402
 import tracemalloc  # noqa: E402
+import types  # noqa: E402
 from collections.abc import Callable  # noqa: E402
+from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -85,11 +94,50 @@ def plain_euler(velocity: Callable[[Any, Any], Any], noise: Any, num_steps: int,
     return x
 
 
-def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[..., Any], repeats: int) -> dict[str, float]:
+def load_reference(rev: str) -> types.SimpleNamespace:
+    """``sample`` and ``DVAC`` of commit ``rev``: its sampler.py and rule.py, loaded as extra modules of
+    today's ``dvac`` package (their relative imports resolve to today's helpers, which they share)."""
+    root = Path(__file__).resolve().parent.parent
+    found = {}
+    for name in ("sampler", "rule"):
+        try:
+            source = subprocess.run(["git", "-C", str(root), "show", f"{rev}:src/dvac/{name}.py"], check=True,
+                                    capture_output=True, text=True).stdout
+        except (OSError, subprocess.CalledProcessError) as err:
+            raise SystemExit(f"--compare-ref {rev!r}: cannot read src/dvac/{name}.py at that commit with git "
+                             f"({getattr(err, 'stderr', '') or err})") from None
+        module_name = f"dvac._reference_{name}"
+        module = importlib.util.module_from_spec(importlib.util.spec_from_loader(module_name, loader=None))
+        module.__package__ = "dvac"
+        sys.modules[module_name] = module  # dataclasses resolve their module by name
+        exec(compile(source, f"{rev}:src/dvac/{name}.py", "exec"), module.__dict__)
+        found[name] = module
+    return types.SimpleNamespace(sample=found["sampler"].sample, DVAC=found["rule"].DVAC)
+
+
+def same_bits(a: Any, b: Any) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def check_reference(velocity: Callable[[Any, Any], Any], noise: Any, ref: types.SimpleNamespace) -> None:
+    """Today's sample + decide and the reference's give the same bits over a few chunks of fresh noise."""
+    today, before = dvac.DVAC(alpha=2.0), ref.DVAC(alpha=2.0)
+    for k in range(12):  # past the window's fill: the steady-state path too
+        x0 = noise * (1.0 + 0.05 * k)
+        a, b = dvac.sample(velocity, x0, M, tail=L), ref.sample(velocity, x0, M, tail=L)
+        for field in ("actions", "estimates", "times", "variance"):
+            assert same_bits(getattr(a, field), getattr(b, field)), f"{field} differs from the reference"
+        assert same_bits(today.decide(a.variance), before.decide(b.variance)), "decisions differ"
+
+
+def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[..., Any], repeats: int,
+            ref: types.SimpleNamespace | None = None) -> dict[str, float]:
     """Median plain time, median paired (capture + decide - plain) difference and the A/A noise floor.
 
-    Three calls per round in a rotating order (plain, a second plain, captured): the floor is the median
-    paired difference of the two identical plain calls, the resolution of the difference column.
+    Three calls per round in a rotating order (plain, a second plain, captured; a fourth, the reference's
+    capture, with ``ref``): the floor is the median paired difference of the two identical plain calls, the
+    resolution of the difference column.
     """
     rule = dvac.DVAC(alpha=2.0)
 
@@ -99,23 +147,32 @@ def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[...,
     def captured() -> None:
         rule.decide(dvac.sample(velocity, noise, M, tail=L).variance)
 
-    for _ in range(max(10, repeats // 10)):  # warm-up; the rule's windows fill (steady state)
-        plain()
-        captured()
-    calls = (("plain", plain), ("again", plain), ("captured", captured))
-    plain_s, diff_s, floor_s = [], [], []
+    calls = [("plain", plain), ("again", plain), ("captured", captured)]
+    if ref is not None:
+        ref_rule = ref.DVAC(alpha=2.0)
+
+        def reference() -> None:
+            ref_rule.decide(ref.sample(velocity, noise, M, tail=L).variance)
+
+        calls.append(("reference", reference))
+    for _ in range(max(10, repeats // 10)):  # warm-up; the rules' windows fill (steady state)
+        for _, fn in calls:
+            fn()
+    spent_all: dict[str, list[float]] = {name: [] for name, _ in calls}
+    n = len(calls)
     for r in range(repeats):  # rotate which call goes first, so drift hits all alike
-        spent = {}
-        for name, fn in calls[r % 3:] + calls[:r % 3]:
+        for name, fn in calls[r % n:] + calls[:r % n]:
             t0 = time.perf_counter()
             fn()
-            spent[name] = time.perf_counter() - t0
-        plain_s.append(spent["plain"])
-        diff_s.append(spent["captured"] - spent["plain"])
-        floor_s.append(spent["again"] - spent["plain"])
-    med_plain, med_diff = float(np.median(plain_s)), float(np.median(diff_s))
-    return {"plain": med_plain, "diff": med_diff, "ratio": (med_plain + med_diff) / med_plain,
-            "floor": float(np.median(floor_s))}
+            spent_all[name].append(time.perf_counter() - t0)
+    plain_s = np.asarray(spent_all["plain"])
+    med_plain = float(np.median(plain_s))
+    out = {"plain": med_plain, "floor": float(np.median(np.asarray(spent_all["again"]) - plain_s))}
+    for name, key in (("captured", "diff"), ("reference", "ref_diff")):
+        if name in spent_all:
+            out[key] = float(np.median(np.asarray(spent_all[name]) - plain_s))
+            out[key.replace("diff", "ratio")] = (med_plain + out[key]) / med_plain
+    return out
 
 
 def memory_line() -> str:
@@ -149,15 +206,31 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=300, help="timed calls per method and case (default 300)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--compare-ref", metavar="REV", default=None,
+                        help="also time the capture + decision of git commit REV, side by side (e.g. main)")
+    parser.add_argument("--cases", default="trivial,MLP,MLP x10",
+                        help="comma-separated velocity fields to time (default all: trivial,MLP,MLP x10)")
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error(f"--repeats must be >= 1, got {args.repeats}")
+    before_code = None if args.compare_ref is None else load_reference(args.compare_ref)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    models = {"trivial": None, "MLP": make_mlp(700).eval(), "MLP x10": make_mlp(2300).eval()}
+    widths = {"trivial": None, "MLP": 700, "MLP x10": 2300}
+    cases = [c.strip() for c in args.cases.split(",")]
+    if not cases or any(c not in widths for c in cases):
+        parser.error(f"--cases must name some of {sorted(widths)}, got --cases {args.cases!r}")
+    models = {}
+    for name, width in widths.items():  # built in this order whatever is timed: the same weights each run
+        model = None if width is None else make_mlp(width).eval()
+        if name in cases:
+            models[name] = model
     rng = np.random.default_rng(0)
     noise_np = rng.normal(size=(B, H, D)).astype(np.float32)
     noise_t = torch.from_numpy(noise_np.copy())
     print(f"B={B} H={H} D={D} M={M} L={L}; {args.repeats} interleaved calls per case; torch threads {args.threads}; "
-          "difference = median of paired (sample + decide) - plain")
+          "difference = median of paired (sample + decide) - plain"
+          + ("" if before_code is None else f"; 'before' = the same at commit {args.compare_ref}"))
     with torch.inference_mode():
         for name, mlp in models.items():
             params = 0 if mlp is None else sum(p.numel() for p in mlp.parameters())
@@ -171,11 +244,15 @@ def main() -> None:
                 ref = plain_euler(velocity, noise, M, full)
                 got = dvac.sample(velocity, noise, M, tail=L).actions
                 assert np.array_equal(np.asarray(ref), np.asarray(got)), "dvac.sample must return the plain chunk"
-                m = measure(velocity, noise, full, args.repeats)
+                if before_code is not None:
+                    check_reference(velocity, noise, before_code)
+                m = measure(velocity, noise, full, args.repeats, before_code)
+                before = "" if before_code is None else (f"; before {m['ref_diff'] * 1e6:+7.1f} us, "
+                                                 f"ratio {m['ref_ratio']:.3f}")
                 print(f"  {name:8s} ({params / 1e6:5.2f}M) {framework:5s}: plain {m['plain'] * 1e6:9.1f} us, "
                       f"capture + decide {m['diff'] * 1e6:+7.1f} us (target <= 20; A/A floor {m['floor'] * 1e6:+6.1f}), "
                       f"ratio {m['ratio']:.3f}"
-                      + ("   (target <= 1.02)" if name == "MLP" else ""))
+                      + ("   (target <= 1.02)" if name == "MLP" else "") + before)
     print(memory_line())
 
 
