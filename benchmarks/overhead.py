@@ -132,7 +132,7 @@ def check_reference(velocity: Callable[[Any, Any], Any], noise: Any, ref: types.
 
 
 def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[..., Any], repeats: int,
-            ref: types.SimpleNamespace | None = None) -> dict[str, float]:
+            ref: types.SimpleNamespace | None = None, clock: Callable[[], float] = time.perf_counter) -> dict[str, float]:
     """Median plain time, median paired (capture + decide - plain) difference and the A/A noise floor.
 
     Three calls per round in a rotating order (plain, a second plain, captured; a fourth, the reference's
@@ -162,9 +162,9 @@ def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[...,
     n = len(calls)
     for r in range(repeats):  # rotate which call goes first, so drift hits all alike
         for name, fn in calls[r % n:] + calls[:r % n]:
-            t0 = time.perf_counter()
+            t0 = clock()
             fn()
-            spent_all[name].append(time.perf_counter() - t0)
+            spent_all[name].append(clock() - t0)
     plain_s = np.asarray(spent_all["plain"])
     med_plain = float(np.median(plain_s))
     out = {"plain": med_plain, "floor": float(np.median(np.asarray(spent_all["again"]) - plain_s))}
@@ -210,7 +210,12 @@ def main() -> None:
                         help="also time the capture + decision of git commit REV, side by side (e.g. main)")
     parser.add_argument("--cases", default="trivial,MLP,MLP x10",
                         help="comma-separated velocity fields to time (default all: trivial,MLP,MLP x10)")
+    parser.add_argument("--clock", choices=("wall", "cpu"), default="wall",
+                        help="wall: time.perf_counter (default; on a quiet machine); cpu: time.process_time, this "
+                             "process's CPU time, which a machine loaded by others inflates less (it still "
+                             "shares caches and memory bandwidth with them)")
     args = parser.parse_args()
+    clock = time.perf_counter if args.clock == "wall" else time.process_time
     if args.repeats < 1:
         parser.error(f"--repeats must be >= 1, got {args.repeats}")
     before_code = None if args.compare_ref is None else load_reference(args.compare_ref)
@@ -229,6 +234,7 @@ def main() -> None:
     noise_np = rng.normal(size=(B, H, D)).astype(np.float32)
     noise_t = torch.from_numpy(noise_np.copy())
     print(f"B={B} H={H} D={D} M={M} L={L}; {args.repeats} interleaved calls per case; torch threads {args.threads}; "
+          f"{args.clock} clock; "
           "difference = median of paired (sample + decide) - plain"
           + ("" if before_code is None else f"; 'before' = the same at commit {args.compare_ref}"))
     with torch.inference_mode():
@@ -246,7 +252,7 @@ def main() -> None:
                 assert np.array_equal(np.asarray(ref), np.asarray(got)), "dvac.sample must return the plain chunk"
                 if before_code is not None:
                     check_reference(velocity, noise, before_code)
-                m = measure(velocity, noise, full, args.repeats, before_code)
+                m = measure(velocity, noise, full, args.repeats, before_code, clock)
                 before = "" if before_code is None else (f"; before {m['ref_diff'] * 1e6:+7.1f} us, "
                                                  f"ratio {m['ref_ratio']:.3f}")
                 print(f"  {name:8s} ({params / 1e6:5.2f}M) {framework:5s}: plain {m['plain'] * 1e6:9.1f} us, "

@@ -136,8 +136,7 @@ class DVAC:
         # _push, cleared by reset and bind.
         self._full = False
         self._steady_slot: int | None = None
-        self._scratch: np.ndarray | None = None  # (B, m, H) deviations of the window (never handed out)
-        self._high: np.ndarray | None = None  # (B, H + 1) bool, V > tau with a sentinel column
+        self._steady: _Steady | None = None  # buffers and constants of _decide_steady, for the current window
         self._owner: weakref.ref | None = None  # the executor that bound the rule (see bind)
 
     @classmethod
@@ -210,6 +209,9 @@ class DVAC:
         # A weak reference cannot be pickled: a copied or unpickled rule is owned by no executor until bound.
         state = self.__dict__.copy()
         state["_owner"] = None
+        # The steady-state buffers hold views of the window, which a copy would turn into separate arrays
+        # (writes to them would miss the copied window): the copy rebuilds its own.
+        state["_steady"] = None
         return state
 
     def decide(self, variance: Any, env_ids: Any = None) -> np.ndarray:
@@ -233,42 +235,43 @@ class DVAC:
         host = host_view(variance)
         if host is None or host.dtype is not window.dtype or host.shape != (window.shape[0], window.shape[2]):
             return None
-        # min >= 0 rules out NaN (which compares False) and negatives; max < inf then rules out +inf.
-        if not (host.min() >= 0 and host.max() < np.inf):
-            check_finite(host, non_negative=True)  # raises, naming the first bad entry
-        b, m, horizon = window.shape
-        if self._scratch is None or self._scratch.shape != window.shape or self._scratch.dtype != window.dtype:
-            self._scratch = np.empty_like(window)
-            self._high = np.empty((b, horizon + 1), dtype=bool)
-            self._high[:, horizon] = True  # sentinel: "no high index" reads as H (as lengths_host)
+        steady = self._steady
+        if steady is None or steady.window is not window:
+            steady = self._steady = _Steady(window, self.alpha, self.n_min, self.n_max)
+        # Every finite value >= +0.0 has its bit pattern below +inf's, read as an unsigned integer; NaN,
+        # infinities and negatives (-0.0 too, which the full check accepts) at or above it: one reduction.
+        if not host.view(steady.bits).max() < steady.inf_bits:
+            if not (host.min() >= 0 and host.max() < np.inf):
+                check_finite(host, non_negative=True)  # raises, naming the first bad entry
         # tau = mu + alpha * sigma over the full windows (the steady-state formula of _adaptive_tau)
-        n_values = float(m * horizon)
-        mu = np.add.reduce(window, axis=(1, 2)) / n_values
-        dev = np.subtract(window, mu[:, None, None], out=self._scratch)
+        mu, sigma, n_values = steady.mu, steady.sigma, steady.n_values
+        np.add.reduce(window, axis=(1, 2), out=mu, keepdims=True)
+        np.divide(mu, n_values, out=mu)
+        dev = np.subtract(window, mu, out=steady.scratch)
         np.square(dev, out=dev)
-        sigma = np.add.reduce(dev, axis=(1, 2))
+        np.add.reduce(dev, axis=(1, 2), out=sigma, keepdims=True)
         np.divide(sigma, n_values, out=sigma)
         np.sqrt(sigma, out=sigma)
-        np.multiply(sigma, self.alpha, out=sigma)
-        tau = np.add(mu, sigma, out=sigma)
-        # N_exec as lengths_host computes it
-        high = self._high
-        np.greater(host, tau[:, None], out=high[:, :horizon])
-        n_exec = high.argmax(axis=1)
-        np.maximum(n_exec, self.n_min, out=n_exec)
-        np.minimum(n_exec, horizon if self.n_max is None else self.n_max, out=n_exec)
+        np.multiply(sigma, steady.alpha, out=sigma)
+        np.add(mu, sigma, out=sigma)
+        # N_exec as lengths_host computes it (argmax of V > tau, with a sentinel True at H, then clamped)
+        np.greater(host, steady.tau, out=steady.high_part)
+        n_exec = steady.high.argmax(axis=1)
+        np.maximum(n_exec, steady.n_min, out=n_exec)
+        if steady.n_max is not None:  # argmax <= H already: a cap of H changes nothing
+            np.minimum(n_exec, steady.n_max, out=n_exec)
         # the chunk joins the window: in the one slot every row writes next, or row by row
         slot = self._steady_slot
         if slot is None:
-            window[self._rows(None, b), self._next] = host
+            window[self._rows(None, window.shape[0]), self._next] = host
             self._next += 1
-            self._next %= m
+            self._next %= window.shape[1]
         else:
-            window[:, slot] = host
-            slot = (slot + 1) % m
+            np.copyto(steady.slots[slot], host)
+            slot = (slot + 1) % window.shape[1]
             self._next.fill(slot)
             self._steady_slot = slot
-        return n_exec.astype(np.int64, copy=False)
+        return n_exec if n_exec.dtype is _INT64 else n_exec.astype(np.int64)
 
     def decide_detailed(self, variance: Any, env_ids: Any = None) -> Decision:
         """Like :meth:`decide`, also returning tau and V_total per row (host copies, for recording)."""
@@ -417,6 +420,32 @@ class DVAC:
         c = self.config
         mode = f"tau={c.tau}" if c.tau is not None else f"alpha={c.alpha}"
         return f"DVAC({mode}, tail={c.tail}, window={c.window}, n_min={c.n_min}, n_max={c.n_max}, num_envs={self.num_envs})"
+
+
+_INT64 = np.dtype(np.int64)
+
+
+class _Steady:
+    """What :meth:`DVAC._decide_steady` needs for one window array, made once: its scratch buffers (never
+    handed out), their views and the rule's constants in the forms the ufuncs take."""
+
+    def __init__(self, window: np.ndarray, alpha: float, n_min: int, n_max: int | None) -> None:
+        b, m, horizon = window.shape
+        self.window = window  # the window these buffers fit (a new window array makes a new _Steady)
+        self.scratch = np.empty_like(window)  # (B, m, H) deviations
+        self.mu = np.empty((b, 1, 1), dtype=window.dtype)
+        self.sigma = np.empty((b, 1, 1), dtype=window.dtype)  # becomes tau in place
+        self.tau = self.sigma.reshape(b, 1)  # a view: tau per row, against V (B, H)
+        self.high = np.empty((b, horizon + 1), dtype=bool)  # V > tau, and a sentinel True at index H
+        self.high[:, horizon] = True  # "no high index" reads as H (as lengths_host)
+        self.high_part = self.high[:, :horizon]
+        self.slots = [window[:, j] for j in range(m)]  # the views the whole batch writes in turn
+        self.n_values = float(m * horizon)
+        self.alpha = alpha
+        self.n_min = n_min
+        self.n_max = None if n_max is None or n_max >= horizon else n_max
+        self.bits = np.dtype(f"u{window.dtype.itemsize}")
+        self.inf_bits = np.array(np.inf, dtype=window.dtype).view(self.bits)[()]
 
 
 def _same_framework(a: type, b: type) -> bool:

@@ -115,8 +115,30 @@ def sample(
     kept_v: list[Any] = []
     x = noise
     on_host = type(noise) is np.ndarray  # NumPy's own full: the Array API wrapper costs more than it does
-    new_full = getattr(noise, "new_full", None) if type(noise).__module__ == "torch" else None
+    is_torch = type(noise).__module__ == "torch"
+    new_full = getattr(noise, "new_full", None) if is_torch else None
     dev = None if on_host or new_full is not None else device(noise)
+    host_noise = noise if on_host else host_view(noise) if is_torch else None
+    if on_step is None and host_noise is not None and host_noise.dtype in _HOST_DTYPES:
+        # The M time rows made at once, (M, B), each step's t a row of it: the values np.full / new_full would
+        # make (t_i cast to the dtype), in one call instead of M. The loop keeps references, nothing more.
+        rows = plan.time_column(host_noise.dtype).repeat(batch, axis=1)
+        t_rows = rows if on_host else _torch_from_numpy()(rows).unbind(0)
+        for i in range(num_steps):
+            v = velocity_fn(x, t_rows[i])
+            if i == 0:
+                _check_velocity(v, x)
+            if i >= first_kept:
+                kept_x.append(x)
+                kept_v.append(v)
+            x = x + dt * v
+        if weights is None:
+            host = _host_capture(kept_x, kept_v, plan, tail is not None, is_torch)
+            if host is not None:  # NumPy, or torch CPU through zero-copy views: the same float ops, no dispatch
+                estimates, variance, kept_times = host
+                return SampleResult(actions=x, estimates=estimates, times=kept_times, variance=variance,
+                                    nfe=num_steps)
+        times = ()  # integrated: the general capture below takes the kept steps
     for i, t in enumerate(times):
         if on_host:
             t_batch = np.full((batch,), t, dtype=noise.dtype)
@@ -140,24 +162,14 @@ def sample(
             kept_x.append(x)
             kept_v.append(v)
         x = x + dt * v
-    if on_step is None and weights is None:
-        host = _host_capture(kept_x, kept_v, plan, tail is not None)
-        if host is not None:  # NumPy, or torch CPU through zero-copy views: the same float ops, no dispatch
-            estimates, variance, kept_times = host
-            if on_host:
-                return SampleResult(actions=x, estimates=estimates, times=kept_times, variance=variance,
-                                    nfe=num_steps)
-            wrap = _torch_from_numpy()
-            return SampleResult(actions=x, estimates=wrap(estimates), times=wrap(kept_times),
-                                variance=None if variance is None else wrap(variance), nfe=num_steps)
     dev = device(noise) if dev is None else dev
     if on_step is not None:
         estimates = xp.stack(kept, axis=1)
         del kept
     else:
-        estimates = _estimates(kept_x, kept_v, times[first_kept:], convention, xp, dev)
+        estimates = _estimates(kept_x, kept_v, plan.times[first_kept:], convention, xp, dev)
         del kept_x, kept_v
-    kept_times = xp.asarray(times[first_kept:], dtype=estimates.dtype, device=dev)
+    kept_times = xp.asarray(plan.times[first_kept:], dtype=estimates.dtype, device=dev)
     if tail is None:
         variance = None
     elif weights is None:  # shapes and dtype are known good here: skip tail_variance's checks
@@ -176,7 +188,30 @@ class _Plan:
     first_kept: int
     keep: int
     convention: str
-    kept_times: dict[Any, np.ndarray]  # per NumPy dtype: the kept t_i, (K,), read-only (copied out)
+    cache: dict[Any, Any]  # per NumPy dtype: read-only host arrays derived from the times (see below)
+
+    def time_column(self, dtype: np.dtype) -> np.ndarray:
+        """The M times t_i cast to ``dtype``, (M, 1), read-only: broadcast into each call's (M, B) rows."""
+        key = ("column", dtype)
+        column = self.cache.get(key)
+        if column is None:
+            column = self.cache[key] = np.asarray(self.times, dtype=dtype).reshape(-1, 1)
+            column.flags.writeable = False
+        return column
+
+    def host_factors(self, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 1, 1, 1) factors t_i (1 - t_i for noise_at_0, formed in Python floats) and (K,) times of the
+        kept steps, cast to ``dtype``, read-only (the times are copied out)."""
+        key = ("factors", dtype)
+        pair = self.cache.get(key)
+        if pair is None:
+            kept = self.times[self.first_kept:]
+            values = kept if self.convention == "noise_at_1" else tuple(1.0 - t for t in kept)
+            factors = np.asarray(values, dtype=dtype).reshape(-1, 1, 1, 1)
+            times = np.asarray(kept, dtype=dtype)
+            factors.flags.writeable = times.flags.writeable = False
+            pair = self.cache[key] = (factors, times)
+        return pair
 
 
 _PLANS: dict[tuple[Any, Any, Any], _Plan] = {}
@@ -196,7 +231,7 @@ def _plan(num_steps: Any, tail: Any, convention: Any) -> _Plan:
     times = tuple(euler_times(num_steps, convention))
     keep = num_steps if tail is None else tail
     plan = _Plan(times=times, dt=(-1.0 if convention == "noise_at_1" else 1.0) / num_steps,
-                 first_kept=num_steps - keep, keep=keep, convention=convention, kept_times={})
+                 first_kept=num_steps - keep, keep=keep, convention=convention, cache={})
     if type(key[0]) is int and (tail is None or type(key[1]) is int):
         if len(_PLANS) > 256:
             _PLANS.clear()
@@ -204,40 +239,56 @@ def _plan(num_steps: Any, tail: Any, convention: Any) -> _Plan:
     return plan
 
 
-def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool) -> tuple[Any, ...] | None:
-    """Estimates (B, K, H, D), variance (B, H) | None and times (K,) in NumPy, or None where it cannot.
+def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool,
+                  is_torch: bool) -> tuple[Any, ...] | None:
+    """Estimates (B, K, H, D), variance (B, H) | None and times (K,) of the kept steps, or None where it cannot.
 
-    Applies to NumPy arrays and CPU torch tensors of one float32/float64 dtype and shape (16-bit inputs
-    are widened by the general path). Each z_i = x_i - t_i v_i is written straight into a (K, B, H, D)
-    buffer, whose per-step slices are contiguous (strided slices cost ~3x more at these sizes); the
-    estimates are returned as its (B, K, H, D) view. The float operations are those of :func:`_estimates`
-    and :func:`_variance_of` in the same order (elementwise IEEE products and differences, sums over K in
-    sequence): torch's CPU kernels give the same bits, and tests compare the paths.
+    Applies to NumPy arrays and CPU torch tensors outside autograd, every kept x_i and v_i of one
+    float32/float64 dtype and shape (16-bit inputs are widened by the general path); returns arrays of the
+    input's kind. The kept x_i and v_i are each concatenated once into (K, B, H, D) buffers and every
+    formula then runs once on all K steps, a handful of calls instead of two per step: z = x - f * v
+    with f the (K, 1, 1, 1) factors t_i (1 - t_i for noise_at_0) cast to the dtype, as the per-step
+    product casts its Python scalar. The variance is :func:`_steps_first_variance`: the same float
+    operations in the same order as the per-step formula and :func:`dvac.tail_variance` (elementwise IEEE
+    products and differences, sums over K in sequence), and tests compare the bits.
     """
-    first = host_view(xs[0])
-    if first is None or first.dtype not in (np.float32, np.float64):
-        return None
-    dtype, shape, keep = first.dtype, first.shape, plan.keep
-    est = np.empty((keep, *shape), dtype=dtype)
-    noise_at_1 = plan.convention == "noise_at_1"
-    for j, t in enumerate(plan.times[plan.first_kept:]):
-        x, v = host_view(xs[j]), host_view(vs[j])
-        if x is None or v is None or x.dtype is not dtype or v.dtype is not dtype or x.shape != shape \
-                or v.shape != shape:
+    keep = plan.keep
+    if is_torch:
+        torch = sys.modules["torch"]
+        try:  # stack refuses unequal shapes; numpy() refuses autograd, CUDA and bfloat16 (the general path)
+            x, v = torch.stack(xs).numpy(), torch.stack(vs).numpy()
+        except (RuntimeError, TypeError):
             return None
-        z = est[j]
-        if noise_at_1:
-            np.subtract(x, np.multiply(v, t, out=z), out=z)  # t: a Python float, cast to dtype (weak scalar)
-        else:
-            np.add(x, np.multiply(v, 1.0 - t, out=z), out=z)
+    else:
+        shape = xs[0].shape
+        for a in xs:  # np.concatenate would join unequal batch sizes: one shape, and NumPy's own arrays
+            if type(a) is not np.ndarray or a.shape != shape:
+                return None
+        for a in vs:
+            if type(a) is not np.ndarray or a.shape != shape:
+                return None
+        x, v = np.concatenate(xs), np.concatenate(vs)
+        x, v = x.reshape(keep, *shape), v.reshape(keep, *shape)
+    # Mixed dtypes were promoted as the general path's stack promotes them (16-bit widened exactly).
+    if x.dtype not in _HOST_DTYPES or v.dtype is not x.dtype or x.shape != v.shape:
+        return None
     xs.clear()
     vs.clear()
-    times = plan.kept_times.get(dtype)
-    if times is None:
-        times = plan.kept_times[dtype] = np.asarray(plan.times[plan.first_kept:], dtype=dtype)
-        times.flags.writeable = False
-    variance = _steps_first_variance(est) if with_variance else None
-    return est.transpose(1, 0, 2, 3), variance, times.copy()
+    factors, times = plan.host_factors(x.dtype)
+    est = np.multiply(v, factors, out=v)
+    if plan.convention == "noise_at_1":
+        np.subtract(x, est, out=est)
+    else:
+        np.add(x, est, out=est)
+    variance = _steps_first_variance(est, scratch=x) if with_variance else None
+    estimates, times = est.transpose(1, 0, 2, 3), times.copy()
+    if not is_torch:
+        return estimates, variance, times
+    wrap = _torch_from_numpy()
+    return wrap(estimates), None if variance is None else wrap(variance), wrap(times)
+
+
+_HOST_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 def _torch_from_numpy() -> Callable[[np.ndarray], Any]:
@@ -291,16 +342,17 @@ def _stack(arrays: list[Any], xp: Any) -> Any:
     return xp.stack(arrays, axis=1)
 
 
-def _steps_first_variance(est: np.ndarray) -> np.ndarray:
+def _steps_first_variance(est: np.ndarray, scratch: np.ndarray | None = None) -> np.ndarray:
     """Tail variance (B, H) of NumPy estimates laid out steps first, ``est`` (L, B, H, D).
 
     np.mean's Python layer is most of its cost at these sizes: the same ufuncs, sums over L in sequence
-    (as NumPy reduces a non-innermost axis), in place where they can be.
+    (as NumPy reduces a non-innermost axis), in place where they can be. ``scratch``: an array of est's
+    shape and dtype that may be overwritten (the deviations go there), else one is allocated.
     """
     count = est.shape[0]
     mean = np.add.reduce(est, axis=0)
     np.divide(mean, count, out=mean)
-    dev = np.subtract(est, mean)
+    dev = np.subtract(est, mean, out=scratch)
     np.square(dev, out=dev)
     per_dim = np.add.reduce(dev, axis=0)
     np.divide(per_dim, count, out=per_dim)
