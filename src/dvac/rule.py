@@ -240,7 +240,7 @@ class DVAC:
             steady = self._steady = _Steady(window, self.alpha, self.n_min, self.n_max)
         # Every finite value >= +0.0 has its bit pattern below +inf's, read as an unsigned integer; NaN,
         # infinities and negatives (-0.0 too, which the full check accepts) at or above it: one reduction.
-        if not host.view(steady.bits).max() < steady.inf_bits:
+        if not _max(host.view(steady.bits), axis=None) < steady.inf_bits:
             if not (host.min() >= 0 and host.max() < np.inf):
                 check_finite(host, non_negative=True)  # raises, naming the first bad entry
         # tau = mu + alpha * sigma over the full windows (the steady-state formula of _adaptive_tau)
@@ -423,6 +423,7 @@ class DVAC:
 
 
 _INT64 = np.dtype(np.int64)
+_max = np.maximum.reduce  # ndarray.max without its Python-level wrapper
 
 
 class _Steady:

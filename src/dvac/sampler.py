@@ -61,6 +61,14 @@ class SampleResult:
     """Network (velocity) evaluations spent: M."""
 
 
+def _result(actions: Any, estimates: Any, times: Any, variance: Any, nfe: int) -> SampleResult:
+    """``SampleResult(...)`` for the hot path: the frozen dataclass's fields set as its ``__init__`` sets them,
+    without its five ``object.__setattr__`` calls (the instance is frozen alike afterwards)."""
+    result = object.__new__(SampleResult)
+    result.__dict__.update(actions=actions, estimates=estimates, times=times, variance=variance, nfe=nfe)
+    return result
+
+
 def euler_times(num_steps: int, convention: str = "noise_at_1") -> list[float]:
     """The M denoising times t_0..t_{M-1} at which the velocity is evaluated (uniform Euler grid)."""
     check_convention(convention)
@@ -136,8 +144,7 @@ def sample(
             host = _host_capture(kept_x, kept_v, plan, tail is not None, is_torch)
             if host is not None:  # NumPy, or torch CPU through zero-copy views: the same float ops, no dispatch
                 estimates, variance, kept_times = host
-                return SampleResult(actions=x, estimates=estimates, times=kept_times, variance=variance,
-                                    nfe=num_steps)
+                return _result(x, estimates, kept_times, variance, num_steps)
         times = ()  # integrated: the general capture below takes the kept steps
     for i, t in enumerate(times):
         if on_host:
@@ -243,14 +250,15 @@ def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool
                   is_torch: bool) -> tuple[Any, ...] | None:
     """Estimates (B, K, H, D), variance (B, H) | None and times (K,) of the kept steps, or None where it cannot.
 
-    Applies to NumPy arrays and CPU torch tensors outside autograd, every kept x_i and v_i of one
-    float32/float64 dtype and shape (16-bit inputs are widened by the general path); returns arrays of the
-    input's kind. The kept x_i and v_i are each concatenated once into (K, B, H, D) buffers and every
-    formula then runs once on all K steps, a handful of calls instead of two per step: z = x - f * v
-    with f the (K, 1, 1, 1) factors t_i (1 - t_i for noise_at_0) cast to the dtype, as the per-step
-    product casts its Python scalar. The variance is :func:`_steps_first_variance`: the same float
-    operations in the same order as the per-step formula and :func:`dvac.tail_variance` (elementwise IEEE
-    products and differences, sums over K in sequence), and tests compare the bits.
+    Applies to NumPy arrays and CPU torch tensors outside autograd whose kept x_i (and v_i) have one shape
+    and stack to one float32/float64 dtype (stacking promotes as the general path's stack does; 16-bit
+    noise takes the general path, which widens it); returns arrays of the input's kind. The kept x_i and
+    v_i are each joined once into (K, B, H, D) buffers and every formula then runs once on all K steps, a
+    handful of calls instead of two per step: z = x - f * v with f the (K, 1, 1, 1) factors t_i
+    (1 - t_i for noise_at_0) cast to the dtype, as the per-step product casts its Python scalar. The
+    variance is :func:`_steps_first_variance`: the same float operations in the same order as the
+    per-step formula and :func:`dvac.tail_variance` (elementwise IEEE products and differences, sums
+    over K in sequence); tests/test_capture_reference.py compares the bits.
     """
     keep = plan.keep
     if is_torch:
