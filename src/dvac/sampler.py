@@ -126,11 +126,11 @@ def sample(
     is_torch = type(noise).__module__ == "torch"
     new_full = getattr(noise, "new_full", None) if is_torch else None
     dev = None if on_host or new_full is not None else device(noise)
-    host_noise = noise if on_host else host_view(noise) if is_torch else None
-    if on_step is None and host_noise is not None and host_noise.dtype in _HOST_DTYPES:
+    host_dtype = noise.dtype if on_host else _torch_host_dtype(noise.dtype) if is_torch and noise.is_cpu else None
+    if on_step is None and host_dtype is not None and host_dtype in _HOST_DTYPES:
         # The M time rows made at once, (M, B), each step's t a row of it: the values np.full / new_full would
         # make (t_i cast to the dtype), in one call instead of M. The loop keeps references, nothing more.
-        rows = plan.time_column(host_noise.dtype).repeat(batch, axis=1)
+        rows = plan.time_column(host_dtype).repeat(batch, axis=1)
         t_rows = rows if on_host else _torch_from_numpy()(rows).unbind(0)
         for i in range(num_steps):
             v = velocity_fn(x, t_rows[i])
@@ -297,6 +297,17 @@ def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool
 
 
 _HOST_DTYPES = (np.dtype(np.float32), np.dtype(np.float64))
+
+
+_TORCH_HOST: dict[Any, np.dtype] = {}
+
+
+def _torch_host_dtype(dtype: Any) -> np.dtype | None:
+    """The NumPy dtype of a torch float32/float64 dtype, else None (no tensor conversion: a lookup)."""
+    if not _TORCH_HOST:  # torch is loaded: a torch tensor got here
+        torch = sys.modules["torch"]
+        _TORCH_HOST.update({torch.float32: np.dtype(np.float32), torch.float64: np.dtype(np.float64)})
+    return _TORCH_HOST.get(dtype)
 
 
 def _torch_from_numpy() -> Callable[[np.ndarray], Any]:
