@@ -133,3 +133,14 @@ def test_fast_path_falls_back_for_what_it_cannot_take():
     want = reference_sample(lambda x, t: 0.5 * x, torch.from_numpy(noise), M, L, "noise_at_1")
     _same(graded.estimates.detach(), want[1], "estimates under autograd")
     np.testing.assert_allclose(graded.variance.detach().numpy(), want[3].numpy(), rtol=1e-6)  # torch's own sums
+
+
+def test_integer_variances_decide_in_the_steady_state_like_their_float_values():
+    # The steady whole-batch path forms its deviations in the window's own buffers: an integer window goes
+    # to the general path, which decides as for the same values in float64.
+    ints, floats = dvac.DVAC(window=2), dvac.DVAC(window=2)
+    rng = np.random.default_rng(9)
+    for _ in range(6):
+        v = rng.integers(0, 50, size=(3, 6))
+        np.testing.assert_array_equal(ints.decide(v), floats.decide(v.astype(np.float64)))
+    assert ints._full and floats._full

@@ -238,6 +238,8 @@ class DVAC:
         steady = self._steady
         if steady is None or steady.window is not window:
             steady = self._steady = _Steady(window, self.alpha, self.n_min, self.n_max)
+        if steady.bits is None:  # an integer window: the general path forms its float mean and deviations
+            return None
         # Every finite value >= +0.0 has its bit pattern below +inf's, read as an unsigned integer; NaN,
         # infinities and negatives (-0.0 too, which the full check accepts) at or above it: one reduction.
         if not _max(host.view(steady.bits), axis=None) < steady.inf_bits:
@@ -433,6 +435,10 @@ class _Steady:
     def __init__(self, window: np.ndarray, alpha: float, n_min: int, n_max: int | None) -> None:
         b, m, horizon = window.shape
         self.window = window  # the window these buffers fit (a new window array makes a new _Steady)
+        # the unsigned integer type of the float's bits, for the finite check; None: not a float window
+        self.bits = np.dtype(f"u{window.dtype.itemsize}") if window.dtype in (np.float32, np.float64) else None
+        if self.bits is None:
+            return
         self.scratch = np.empty_like(window)  # (B, m, H) deviations
         self.mu = np.empty((b, 1, 1), dtype=window.dtype)
         self.sigma = np.empty((b, 1, 1), dtype=window.dtype)  # becomes tau in place
@@ -445,7 +451,6 @@ class _Steady:
         self.alpha = alpha
         self.n_min = n_min
         self.n_max = None if n_max is None or n_max >= horizon else n_max
-        self.bits = np.dtype(f"u{window.dtype.itemsize}")
         self.inf_bits = np.array(np.inf, dtype=window.dtype).view(self.bits)[()]
 
 
