@@ -144,3 +144,24 @@ def test_integer_variances_decide_in_the_steady_state_like_their_float_values():
         v = rng.integers(0, 50, size=(3, 6))
         np.testing.assert_array_equal(ints.decide(v), floats.decide(v.astype(np.float64)))
     assert ints._full and floats._full
+
+
+def test_a_copied_rule_in_the_steady_state_keeps_deciding_like_the_original():
+    # The steady path writes the window through views of it; a pickled or deep-copied rule must write into
+    # its own window, not into detached copies of those views.
+    import copy
+    import pickle
+
+    rule = dvac.DVAC(window=2)
+    rng = np.random.default_rng(10)
+    for _ in range(4):
+        rule.decide(rng.lognormal(size=(3, 6)) * 1e-3)
+    assert rule._steady is not None
+    copies = [pickle.loads(pickle.dumps(rule)), copy.deepcopy(rule)]
+    for _ in range(5):
+        v = rng.lognormal(size=(3, 6)) * 1e-3
+        want = rule.decide(v)
+        for twin in copies:
+            np.testing.assert_array_equal(twin.decide(v), want)
+    for twin in copies:
+        np.testing.assert_array_equal(twin._window, rule._window)
