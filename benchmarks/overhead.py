@@ -105,7 +105,7 @@ def load_reference(rev: str) -> types.SimpleNamespace:
                                     capture_output=True, text=True).stdout
         except (OSError, subprocess.CalledProcessError) as err:
             raise SystemExit(f"--compare-ref {rev!r}: cannot read src/dvac/{name}.py at that commit with git "
-                             f"({getattr(err, 'stderr', '') or err})") from None
+                             f"({(getattr(err, 'stderr', '') or str(err)).strip()})") from None
         module_name = f"dvac._reference_{name}"
         module = importlib.util.module_from_spec(importlib.util.spec_from_loader(module_name, loader=None))
         module.__package__ = "dvac"
