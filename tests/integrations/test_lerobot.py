@@ -299,7 +299,9 @@ def test_the_wrapper_is_a_torch_module_that_forwards_to_the_policy():
     wrapper.eval()
     assert not wrapper.training
     chunk = wrapper.predict_action_chunk({"observation.state": states(2)})
-    torch.testing.assert_close(chunk, policy.predict_action_chunk({"observation.state": states(2)}))
+    vanilla = policy.predict_action_chunk({"observation.state": states(2)})
+    n = int(wrapper.last_n_exec.min())  # DVAC's trusted prefix of the same (deterministic) chunk
+    assert chunk.shape == (2, n, vanilla.shape[-1]) and torch.equal(chunk, vanilla[:, :n])
     with pytest.raises(ValueError, match="no sampling arguments"):
         wrapper.select_action({"observation.state": states(2)}, noise=torch.zeros(1))
     with pytest.raises(AttributeError):
@@ -371,3 +373,18 @@ def test_rtc_guidance_is_outside_the_hook_so_the_recorded_velocity_is_unguided()
     with warnings.catch_warnings():
         warnings.simplefilter("error", ConventionWarning)
         assert capture.chunk_output(chunk, check=False).variance.shape == (2, 8)
+
+
+def test_a_processed_batch_keeps_its_transition_fields_shared_and_a_mixed_one_raises():
+    """What every PolicyProcessorPipeline output carries (transition_to_batch): action None, next.*, info {}."""
+    policy = TinyFlowPolicy()
+    wrapper = DVACLeRobotPolicy(policy, rule=dvac.DVAC(tail=3))
+    b = 3
+    processed = {"observation.state": states(b), "action": None, "next.reward": 0.0, "next.done": False,
+                 "next.truncated": False, "info": {}, "task": ["a", "b", "c"]}
+    assert wrapper.select_action(processed).shape == (b, 4)
+    seen = policy.seen_batches[-1]
+    assert seen["info"] == {} and seen["next.done"] is False and "action" not in seen
+    assert wrapper.predict_action_chunk(processed).shape[0] == b
+    with pytest.raises(ValueError, match=r"batch\['index'\] has leading dimension 2 but the batch has B=3"):
+        wrapper.select_action({**processed, "index": torch.arange(2)})

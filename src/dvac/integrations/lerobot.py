@@ -17,11 +17,16 @@ the call to the method's signature, so keyword (``x_t=``, ``timestep=``) and pos
 and computes the estimate at once, so a caller that later changes its time tensor in place (openpi's
 torch port does ``time += dt``; checked on a structural replica only) cannot corrupt what was recorded.
 
-RTC (real-time chunking, ``config.rtc_config``): the velocity the hook sees is the UNGUIDED one (RTC calls
-the original ``denoise_step`` and adds its guidance correction outside it), so with guidance active the
-last estimate no longer equals the returned chunk: pass ``check_convention=False`` there (checked on a
-structural replica, not on LeRobot's RTCProcessor). ``DVACLeRobotPolicy`` never passes RTC arguments
-(LeRobot's own ``select_action`` refuses RTC too).
+RTC (real-time chunking, ``config.rtc_config.enabled``): ``euler_integrate`` then gets each step's velocity
+from ``policy.model.rtc_processor.denoise_step(x_t=..., time=..., original_denoise_step_partial=...)``,
+which calls the original ``denoise_step`` (the UNGUIDED velocity) and subtracts its guidance correction
+(pulling the first ``inference_delay`` actions toward ``prev_chunk_left_over``). DVAC measures the GUIDED
+estimates by default (``rtc_estimates="guided"``: the hook is on the RTC processor's ``denoise_step``):
+they are the trajectory the returned chunk comes from (the last guided estimate IS the chunk, so the
+convention check holds), whereas the unguided ones describe a chunk that is never executed.
+``rtc_estimates="unguided"`` hooks the model's ``denoise_step`` instead (the last estimate then differs
+from the chunk once guidance acts: the convention check is skipped). Without ``prev_chunk_left_over`` RTC
+applies no guidance and both are the same (checked on real LeRobot 0.6.1 in ``make test-lerobot``).
 
 torch.compile (``config.compile_model=True`` compiles ``model.sample_actions``): the recording is wrapped in
 ``torch.compiler.disable``, so it is safe, at the price of one graph break per denoising step.
@@ -43,6 +48,7 @@ __all__ = [
     "LeRobotDiffusionCapture",
     "LeRobotChunkPolicy",
     "real_action_dim",
+    "rtc_enabled",
     "ALOHA_HINT",
 ]
 
@@ -71,6 +77,14 @@ def real_action_dim(config: Any) -> int:
     if width < 1:
         raise ValueError(f"policy.config.output_features['action'].shape[0] must be >= 1, got {width}")
     return width
+
+
+def rtc_enabled(policy: Any) -> bool:
+    """Whether the flow policy samples with RTC guidance (``config.rtc_config.enabled`` and an RTC processor)."""
+    config = getattr(policy, "config", None)
+    rtc_config = getattr(config, "rtc_config", None)
+    model = _flow_model(policy)
+    return bool(getattr(rtc_config, "enabled", False)) and getattr(model, "rtc_processor", None) is not None
 
 
 def _describe(obj: Any, attrs: tuple[str, ...]) -> str:
@@ -136,6 +150,7 @@ class LeRobotFlowCapture(Capture):
         check_convention: bool = True,
         x_name: str = "x_t",
         t_name: str = "timestep",
+        rtc_estimates: str = "guided",
     ) -> None:
         """
         Args:
@@ -147,12 +162,18 @@ class LeRobotFlowCapture(Capture):
                 (the padded dimensions up to ``max_action_dim`` are dropped before the variance).
             check_convention: after sampling, check that the last estimate is the returned chunk (warns).
             x_name, t_name: the parameter names of the sample and the time in ``denoise_step``.
+            rtc_estimates: with RTC enabled (``config.rtc_config.enabled``), "guided" records the RTC
+                processor's guided velocities (the trajectory of the returned chunk), "unguided" the model's
+                own (see the module docstring). Ignored without RTC.
         """
         model = _flow_model(policy)
         if model is None:
             raise _no_sampler_error(policy)
+        if rtc_estimates not in ("guided", "unguided"):
+            raise ValueError(f"rtc_estimates must be 'guided' or 'unguided', got rtc_estimates={rtc_estimates!r}")
         self.model = model
         config = getattr(policy, "config", None) or getattr(model, "config", None)
+        self.rtc_estimates = rtc_estimates
         if action_dim is None and config is not None and getattr(config, "output_features", None) is not None:
             action_dim = real_action_dim(config)
         max_dim = getattr(config, "max_action_dim", None)
@@ -161,6 +182,7 @@ class LeRobotFlowCapture(Capture):
                 f"action-dimension mismatch: the real action width {action_dim} exceeds "
                 f"config.max_action_dim={max_dim} that the model denoises"
             )
+        self.policy = policy
         signature = inspect.signature(model.denoise_step)
         missing = [n for n in (x_name, t_name) if n not in signature.parameters]
         if missing:
@@ -170,7 +192,7 @@ class LeRobotFlowCapture(Capture):
             )
         self.signature = signature
         self.x_name, self.t_name = x_name, t_name
-        self.check_convention = bool(check_convention)
+        self._check_convention = bool(check_convention)
         if getattr(config, "adapt_to_pi_aloha", False):
             self.fix_hint = ALOHA_HINT
         self.trace = EstimateTrace(
@@ -179,17 +201,31 @@ class LeRobotFlowCapture(Capture):
         )
         self._record = _compiler_disable(self._record_step)
 
+    @property
+    def check_convention(self) -> bool:  # type: ignore[override]
+        """The check asked for, except for unguided estimates under RTC (the last one is not the chunk)."""
+        return self._check_convention and not (rtc_enabled(self.policy) and self.rtc_estimates == "unguided")
+
+    def _hook(self) -> tuple[Any, inspect.Signature, str, str]:
+        """(object, its denoise_step signature, x name, t name) to hook now: RTC may be enabled after construction."""
+        if rtc_enabled(self.policy) and self.rtc_estimates == "guided":
+            # RTCProcessor.denoise_step(x_t, prev_chunk_left_over, inference_delay, time, ...) -> guided v
+            processor = self.model.rtc_processor
+            return processor, inspect.signature(processor.denoise_step), "x_t", "time"
+        return self.model, self.signature, self.x_name, self.t_name
+
     def _record_step(self, x: Any, t: Any, v: Any) -> None:
         detach = (lambda a: a.detach()) if hasattr(x, "detach") else (lambda a: a)
         t = detach(t) if hasattr(t, "detach") else t
         self.trace.record_velocity(detach(x), t, detach(v))
 
     def _install(self) -> None:
-        model = self.model
+        model, signature, x_name, t_name = self._hook()
+        self.target = model
         self._had_own = "denoise_step" in vars(model)
         original = model.denoise_step
         self._previous = original
-        signature, x_name, t_name, record = self.signature, self.x_name, self.t_name, self._record
+        record = self._record
 
         def denoise_step(*args: Any, **kwargs: Any) -> Any:
             velocity = original(*args, **kwargs)
@@ -201,9 +237,9 @@ class LeRobotFlowCapture(Capture):
 
     def _remove(self) -> None:
         if self._had_own:
-            self.model.denoise_step = self._previous
+            self.target.denoise_step = self._previous
         else:
-            del self.model.denoise_step
+            del self.target.denoise_step
 
 
 class LeRobotDiffusionCapture(SchedulerCapture):
@@ -236,7 +272,7 @@ class LeRobotChunkPolicy:
     """
 
     def __init__(self, policy: Any, *, tail: int = 5, convention: str = "noise_at_1",
-                 check_convention: bool = True) -> None:
+                 check_convention: bool = True, rtc_estimates: str = "guided") -> None:
         if not callable(getattr(policy, "predict_action_chunk", None)):
             raise ValueError(
                 f"expected a LeRobot policy with predict_action_chunk(batch); got {_describe(policy, ('predict_action_chunk', 'select_action'))}"
@@ -253,7 +289,8 @@ class LeRobotChunkPolicy:
             if getattr(config, "adapt_to_pi_aloha", False):
                 check_convention = False  # see ALOHA_HINT: the chunk is re-encoded after sampling
             self.capture: Capture = LeRobotFlowCapture(policy, tail=tail, convention=convention,
-                                                       check_convention=check_convention)
+                                                       check_convention=check_convention,
+                                                       rtc_estimates=rtc_estimates)
             self.chunk_size = int(config.chunk_size)
         elif _diffusion_scheduler(policy) is not None:
             self.kind = "diffusion"
@@ -266,12 +303,13 @@ class LeRobotChunkPolicy:
         self.last_device: Any = None
         self.last_dtype: Any = None
 
-    def predict_chunk(self, obs: Mapping[str, Any]) -> ChunkOutput:
+    def predict_chunk(self, obs: Mapping[str, Any], **kwargs: Any) -> ChunkOutput:
+        """One captured chunk; ``kwargs`` (RTC's ``inference_delay``, ``prev_chunk_left_over``) go to the policy."""
         import torch
 
         batch = {**obs, **self.static}
         with self.capture:
-            actions = self.policy.predict_action_chunk(batch)
+            actions = self.policy.predict_action_chunk(batch, **kwargs)
         if not isinstance(actions, torch.Tensor) or actions.ndim != 3:
             raise ValueError(f"predict_action_chunk must return a (b, H, A) tensor, got {type(actions).__name__} "
                              f"{getattr(actions, 'shape', '')}")

@@ -16,6 +16,8 @@ when installed).
 
 from __future__ import annotations
 
+import dataclasses
+import logging
 from collections.abc import Mapping
 from typing import Any
 
@@ -27,7 +29,7 @@ from .._validate import check_env_ids
 from ..execution.base import batch_size
 from .lerobot import ACTION, OBS_PREFIX, LeRobotChunkPolicy
 
-__all__ = ["DVACLeRobotPolicy", "LEROBOT_BASE"]
+__all__ = ["DVACLeRobotPolicy", "LEROBOT_BASE", "DVACConfigFields", "DVACPolicyMixin", "TRANSITION_KEYS"]
 
 
 def _base() -> type:
@@ -93,20 +95,28 @@ def _is_shared(value: Any) -> bool:
     return hasattr(value, "shape") and len(value.shape) == 0
 
 
+TRANSITION_KEYS = ("info", "next.reward", "next.done", "next.truncated")
+"""Keys ``lerobot.processor.converters.transition_to_batch`` adds to every processed batch (with ``action``):
+transition fields, not observations; the policy reads none of them."""
+
+
 def split_batch(batch: Mapping[str, Any], b: int) -> tuple[dict[str, Any], dict[str, Any]]:
     """Per-environment entries and shared ones of a LeRobot batch of ``b`` environments.
 
     Per environment: tensors / arrays whose leading dimension is ``b``, lists / tuples of ``b`` items
     (LeRobot's ``task`` list), dicts of such. Shared (merged into every sub-batch call): a single string
-    (one task for all), a number, None, a 0-d tensor. Anything else is refused: a tensor with another
-    leading dimension would be mixed up between environments when only some of them replan.
+    (one task for all), a number, None, a 0-d tensor, an empty dict, and the transition fields that every
+    ``PolicyProcessorPipeline`` output carries (``info``, ``next.*``, see :data:`TRANSITION_KEYS`).
+    Anything else is refused: a tensor with another leading dimension would be mixed up between
+    environments when only some of them replan.
 
     Raises:
         ValueError: naming the key, for an entry that is neither.
     """
     per_env, shared = {}, {}
     for key, value in batch.items():
-        if _is_shared(value):
+        if key in TRANSITION_KEYS or key.startswith("next.") or _is_shared(value) or \
+                (isinstance(value, Mapping) and not value):
             shared[key] = value
             continue
         if hasattr(value, "shape"):
@@ -174,6 +184,7 @@ class DVACLeRobotPolicy(LEROBOT_BASE):  # type: ignore[misc, valid-type]
         check_convention: bool = True,
         record: bool = False,
         recorder: Any = None,
+        rtc_estimates: str = "guided",
     ) -> None:
         """
         Args:
@@ -184,6 +195,7 @@ class DVACLeRobotPolicy(LEROBOT_BASE):  # type: ignore[misc, valid-type]
             check_convention: warn when the last clean estimate is not the returned chunk.
             record: keep a :class:`dvac.DecisionRecord` per decision in :attr:`records`.
             recorder: a :class:`dvac.recording.TraceRecorder` to write every call to a trace directory.
+            rtc_estimates: under RTC, measure the "guided" estimates (default) or the "unguided" ones.
         """
         torch.nn.Module.__init__(self)  # PreTrainedPolicy.__init__ only checks and stores the config
         if rule is None:
@@ -191,7 +203,7 @@ class DVACLeRobotPolicy(LEROBOT_BASE):  # type: ignore[misc, valid-type]
         if not isinstance(rule, DVAC | DVACConfig):
             raise ValueError(f"rule must be a dvac.DVAC, a dvac.DVACConfig or None, got {type(rule).__name__}")
         self.chunk_policy = LeRobotChunkPolicy(policy, tail=rule.tail, convention=convention,
-                                               check_convention=check_convention)
+                                               check_convention=check_convention, rtc_estimates=rtc_estimates)
         self.policy = policy  # a sub-module when it is an nn.Module
         if isinstance(policy, torch.nn.Module):
             self.training = policy.training  # an eval-mode policy gives an eval-mode wrapper (train() recurses)
@@ -203,6 +215,9 @@ class DVACLeRobotPolicy(LEROBOT_BASE):  # type: ignore[misc, valid-type]
         self._history: _ObservationHistory | None = None
         self._past_records: list = []  # decisions of executors replaced after a full reset()
         self._resized_ok = False
+        self.chunk_rule: DVAC | None = None
+        self.last_n_exec: np.ndarray | None = None
+        self.last_variance: Any = None
         if hasattr(policy, "reset"):
             policy.reset()  # its own queues stay empty: DiffusionPolicy then reads our stacked batch as is
 
@@ -248,6 +263,8 @@ class DVACLeRobotPolicy(LEROBOT_BASE):  # type: ignore[misc, valid-type]
             self._resized_ok = True  # the next rollout may hand over a batch of another size
             if hasattr(self.policy, "reset"):
                 self.policy.reset()
+            if self.chunk_rule is not None:
+                self.chunk_rule.reset()
         if self.executor is None:
             return
         rows = check_env_ids(env_ids, self.executor.num_envs)
@@ -255,9 +272,37 @@ class DVACLeRobotPolicy(LEROBOT_BASE):  # type: ignore[misc, valid-type]
         if self._history is not None:
             self._history.reset(rows)
 
-    def predict_action_chunk(self, batch: Mapping[str, Any], **kwargs: Any) -> Any:
-        """The wrapped policy's own chunk (B, H, A), unchanged (no capture, no queues)."""
-        return self.policy.predict_action_chunk(batch, **kwargs)
+    def predict_action_chunk(self, batch: Mapping[str, Any], **kwargs: Any) -> torch.Tensor:
+        """DVAC's trusted prefix of one chunk: batch (dict of (B, ...)) -> (B, N, A), N = min of the rows' N_exec.
+
+        What LeRobot's RTC loop (``lerobot-rollout`` with RTC) and its async policy server call. The actions
+        are the wrapped policy's own chunk, cut after the first N of them (normalized space; the
+        postprocessor applies as for the full chunk); each row's own N_exec is in :attr:`last_n_exec`
+        ((B,) ints), its variance in :attr:`last_variance` ((B, H)). ``kwargs`` (RTC's ``inference_delay``,
+        ``prev_chunk_left_over``, ``execution_horizon``) go to the wrapped policy unchanged. Under RTC the
+        variance is that of the GUIDED estimates (see :mod:`dvac.integrations.lerobot`).
+
+        RTC replaces its queue by ``chunk[delay:]`` and asks for the next chunk once at most
+        ``rtc_queue_threshold`` actions are left, so with d = ceil(latency_s * fps) control steps of
+        inference delay: ``rtc_queue_threshold >= d`` (the next chunk arrives before the queue is empty)
+        and ``n_min >= d + 1`` (every chunk leaves at least one action after the delay).
+
+        The rule deciding N here keeps its own window (:attr:`chunk_rule`, one row per batch row), apart
+        from ``select_action``'s per-environment ones; ``reset()`` clears both.
+        """
+        if not isinstance(batch, Mapping):
+            raise ValueError(f"batch must be a dict of batch-first tensors, got {type(batch).__name__}")
+        batch = {k: v for k, v in batch.items() if k != ACTION}
+        b = _batch_rows(batch)
+        per_env, static = split_batch(batch, b)
+        self.chunk_policy.static = static
+        output = self.chunk_policy.predict_chunk(per_env, **kwargs)
+        if self.chunk_rule is None or self.chunk_rule.num_envs != b:
+            self.chunk_rule = DVAC.from_config(self._rule_config(), num_envs=b)
+        self.last_n_exec = np.asarray(self.chunk_rule.decide(output.variance))
+        self.last_variance = output.variance
+        actions = output.actions.to(self.chunk_policy.last_dtype)  # back from the float32 copy of a 16-bit chunk
+        return actions[:, : int(self.last_n_exec.min())]
 
     def predict_chunk(self, batch: Mapping[str, Any]) -> ChunkOutput:
         """One chunk with its DVAC variance, without touching the queues (ChunkOutput, actions (B, H, A)).
@@ -302,7 +347,7 @@ class DVACLeRobotPolicy(LEROBOT_BASE):  # type: ignore[misc, valid-type]
         try:
             return super().__getattr__(name)  # nn.Module: parameters, buffers, sub-modules
         except AttributeError:
-            if name.startswith("_") or name in ("policy", "chunk_policy", "executor"):
+            if name.startswith("_") or name in ("policy", "chunk_policy", "executor", "chunk_rule"):
                 raise
         policy = self.__dict__.get("_modules", {}).get("policy", self.__dict__.get("policy"))
         if policy is None:
@@ -310,11 +355,13 @@ class DVACLeRobotPolicy(LEROBOT_BASE):  # type: ignore[misc, valid-type]
         return getattr(policy, name)
 
     # ------------------------------------------------------------------------------------------ internals
+    def _rule_config(self) -> DVACConfig:
+        return self._rule_spec.config if isinstance(self._rule_spec, DVAC) else self._rule_spec
+
     def _build(self, num_envs: int) -> None:
         # The batch size is learnt from the first batch and may change after reset(): each (re)build gets a
         # fresh rule from the given config; the live one is ``self.rule``.
-        spec = self._rule_spec.config if isinstance(self._rule_spec, DVAC) else self._rule_spec
-        self.executor = DVACExecutor(self.chunk_policy, spec, num_envs=num_envs, record=self.record)
+        self.executor = DVACExecutor(self.chunk_policy, self._rule_config(), num_envs=num_envs, record=self.record)
         if self.recorder is not None:
             self.recorder.attach(self.executor)
         if self.chunk_policy.kind == "diffusion":
@@ -323,3 +370,112 @@ class DVACLeRobotPolicy(LEROBOT_BASE):  # type: ignore[misc, valid-type]
 
     def __repr__(self) -> str:
         return f"DVACLeRobotPolicy({type(self.policy).__name__}, {self._rule_spec!r})"
+
+
+# ------------------------------------------------------------------------------------ the LeRobot plugin
+@dataclasses.dataclass
+class DVACConfigFields:
+    """The DVAC fields of the ``lerobot_policy_dvac`` plugin's configs (``--policy.dvac_alpha=2`` ...).
+
+    Mixed into a LeRobot config class (``class DVACPI0Config(PI0Config, DVACConfigFields)``); they are saved
+    in ``config.json`` with the rest. :meth:`dvac_rule` validates them (a ValueError names the field).
+    """
+
+    dvac_alpha: float = 2.0
+    """DVAC's tolerance in window standard deviations: tau = mu + alpha * sigma (used when dvac_tau is None)."""
+    dvac_tau: float | None = None
+    """A fixed absolute threshold (> 0); None selects the scale-adaptive one."""
+    dvac_tail: int = 5
+    """L, the number of final clean estimates whose variance is measured (>= 2, at most the number of steps)."""
+    dvac_window: int = 5
+    """m, how many previous chunks' variance sequences the rolling window keeps per environment (>= 1)."""
+    dvac_n_min: int = 1
+    """The fewest actions executed per policy call (>= 1; under RTC at least the inference delay + 1)."""
+    dvac_n_max: int | None = None
+    """The most actions executed per policy call; None: the chunk size H (n_action_steps is not a bound)."""
+
+    def dvac_rule(self) -> DVACConfig:
+        """The :class:`dvac.DVACConfig` of these fields (ValueError naming the ``dvac_*`` field if one is bad)."""
+        try:
+            return DVACConfig(alpha=self.dvac_alpha, tau=self.dvac_tau, tail=self.dvac_tail,
+                              window=self.dvac_window, n_min=self.dvac_n_min, n_max=self.dvac_n_max)
+        except ValueError as error:
+            raise ValueError(f"policy.dvac_*: {error} (the plugin's fields are the rule's, prefixed dvac_)") from error
+
+
+class DVACPolicyMixin:
+    """DVAC in a LeRobot policy class itself: ``class DVACPI0Policy(DVACPolicyMixin, PI0Policy)``.
+
+    The subclass adds no parameter (the upstream checkpoint's state dict loads as it is, strictly by
+    default), and overrides only inference: ``select_action`` executes each environment's DVAC N_exec
+    (as :class:`DVACLeRobotPolicy` does), ``predict_action_chunk`` returns the trusted prefix (B, N, A)
+    with the RTC keyword arguments kept, ``reset`` also clears DVAC's queues and windows. The rule comes
+    from the config's :class:`DVACConfigFields`. After each full ``reset()`` that follows a rollout, the
+    policy calls per environment are logged (INFO, logger ``dvac.lerobot``).
+    """
+
+    def _dvac_upstream(self) -> type:
+        mro = type(self).__mro__
+        return mro[mro.index(DVACPolicyMixin) + 1]
+
+    def _dvac(self) -> DVACLeRobotPolicy:
+        driver = self.__dict__.get("_dvac_driver")
+        if driver is None:
+            # Kept out of nn.Module's registry (it wraps this very module): the state dict stays upstream's.
+            driver = DVACLeRobotPolicy(_Upstream(self, self._dvac_upstream()), rule=self.config.dvac_rule())
+            self.__dict__["_dvac_driver"] = driver
+        return driver
+
+    @property
+    def dvac(self) -> DVACLeRobotPolicy:
+        """The DVAC driver: ``policy_calls``, ``records``, ``last_n_exec``, ``chunk_rule``, ``executor``."""
+        return self._dvac()
+
+    def select_action(self, batch: Mapping[str, Any], **kwargs: Any) -> torch.Tensor:
+        """One action per environment (B, A), normalized space: see :meth:`DVACLeRobotPolicy.select_action`."""
+        return self._dvac().select_action(batch, **kwargs)
+
+    def predict_action_chunk(self, batch: Mapping[str, Any], **kwargs: Any) -> torch.Tensor:
+        """The trusted prefix (B, N, A): see :meth:`DVACLeRobotPolicy.predict_action_chunk` (RTC kwargs kept)."""
+        return self._dvac().predict_action_chunk(batch, **kwargs)
+
+    def reset(self, *args: Any, **kwargs: Any) -> None:
+        self._dvac_upstream().reset(self, *args, **kwargs)
+        driver = self.__dict__.get("_dvac_driver")
+        if driver is None:
+            return
+        calls = driver.policy_calls
+        if calls is not None and int(np.asarray(calls).sum()) > 0:
+            logging.getLogger("dvac.lerobot").info(
+                "DVAC %s: policy calls per environment over the last rollout: %s",
+                getattr(self.config, "type", type(self).__name__), np.asarray(calls).tolist())
+        driver.reset()
+
+    @classmethod
+    def from_pretrained(cls, *args: Any, strict: bool = True, **kwargs: Any) -> Any:
+        """LeRobot's ``from_pretrained``, strict by default: a checkpoint whose keys differ is refused."""
+        return super().from_pretrained(*args, strict=strict, **kwargs)  # type: ignore[misc]
+
+
+class _Upstream:
+    """A plugin policy seen through its upstream class (the vanilla sampler the DVAC driver wraps).
+
+    ``predict_action_chunk`` / ``select_action`` / ``reset`` are the upstream class's; every other attribute
+    (``config``, ``model``, ``diffusion``, ``training``) is the policy's own.
+    """
+
+    def __init__(self, policy: Any, upstream: type) -> None:
+        self.__dict__["_policy"] = policy
+        self.__dict__["_upstream"] = upstream
+
+    def predict_action_chunk(self, batch: Mapping[str, Any], **kwargs: Any) -> Any:
+        return self._upstream.predict_action_chunk(self._policy, batch, **kwargs)
+
+    def select_action(self, batch: Mapping[str, Any], **kwargs: Any) -> Any:
+        return self._upstream.select_action(self._policy, batch, **kwargs)
+
+    def reset(self) -> None:
+        self._upstream.reset(self._policy)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.__dict__["_policy"], name)
