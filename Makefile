@@ -34,20 +34,25 @@ overhead: setup
 	$(BIN)/python benchmarks/overhead.py
 
 # The real-LeRobot check (not part of `make test`: several GB). LeRobot 0.6.1 needs Python >= 3.12 and
-# torch < 2.12, so it gets its own venv; dvac is installed there with normal dependency resolution. The
-# dataset extra is what `lerobot.scripts.lerobot_eval` (rollout, eval_policy) imports.
-LEROBOT_VENV  := .venv-lerobot
-LEROBOT_STAMP := $(LEROBOT_VENV)/.installed-stamp
+# torch < 2.12, so it gets its own venv; dvac and the LeRobot plugin (plugins/lerobot_policy_dvac, its own
+# distribution) are installed there with normal dependency resolution. The dataset extra is what
+# `lerobot.scripts.lerobot_eval` (rollout, eval_policy) imports.
+LEROBOT_VENV   := .venv-lerobot
+LEROBOT_STAMP  := $(LEROBOT_VENV)/.installed-stamp
+LEROBOT_PLUGIN := plugins/lerobot_policy_dvac
 
-$(LEROBOT_STAMP): pyproject.toml Makefile
+$(LEROBOT_STAMP): pyproject.toml $(LEROBOT_PLUGIN)/pyproject.toml Makefile
 	test -x $(LEROBOT_VENV)/bin/python || PYENV_VERSION=3.12.1 python3.12 -m venv $(LEROBOT_VENV)
 	$(LEROBOT_VENV)/bin/python -m pip install -q "lerobot[pi,smolvla,diffusion,dataset]==0.6.1" pytest
 	$(LEROBOT_VENV)/bin/python -m pip install -q -e .
+	$(LEROBOT_VENV)/bin/python -m pip install -q -e $(LEROBOT_PLUGIN)
+	$(LEROBOT_VENV)/bin/python -m pip check
 	touch $(LEROBOT_STAMP)
 
-test-lerobot: $(LEROBOT_STAMP)  ## tiny real pi0 / pi0.5 / SmolVLA / DiffusionPolicy under DVAC, offline (CPU)
+test-lerobot: $(LEROBOT_STAMP)  ## tiny real pi0 / pi0.5 / SmolVLA / DiffusionPolicy under DVAC, lerobot-eval, RTC, offline (CPU)
 	HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 OMP_NUM_THREADS=1 $(LEROBOT_VENV)/bin/python -m pytest -q \
-		tests/integrations/test_lerobot_real.py tests/integrations/test_lerobot.py tests/integrations/test_docs.py
+		tests/integrations/test_lerobot_real.py tests/integrations/test_lerobot_plugin.py \
+		tests/integrations/test_lerobot.py tests/integrations/test_docs.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
