@@ -26,7 +26,8 @@ they are the trajectory the returned chunk comes from (the last guided estimate 
 convention check holds), whereas the unguided ones describe a chunk that is never executed.
 ``rtc_estimates="unguided"`` hooks the model's ``denoise_step`` instead (the last estimate then differs
 from the chunk once guidance acts: the convention check is skipped). Without ``prev_chunk_left_over`` RTC
-applies no guidance and both are the same (checked on real LeRobot 0.6.1 in ``make test-lerobot``).
+returns the model's own velocity, so both are the same. The guided choice is checked against independent
+recorders of both on a tiny real SmolVLA with ``RTCConfig(enabled=True)`` (``make test-lerobot``).
 
 torch.compile (``config.compile_model=True`` compiles ``model.sample_actions``): the recording is wrapped in
 ``torch.compiler.disable``, so it is safe, at the price of one graph break per denoising step.
