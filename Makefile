@@ -36,14 +36,15 @@ overhead: setup
 # The real-LeRobot check (not part of `make test`: several GB). LeRobot 0.6.1 needs Python >= 3.12 and
 # torch < 2.12, so it gets its own venv; dvac and the LeRobot plugin (plugins/lerobot_policy_dvac, its own
 # distribution) are installed there with normal dependency resolution. The dataset extra is what
-# `lerobot.scripts.lerobot_eval` (rollout, eval_policy) imports.
+# `lerobot.scripts.lerobot_eval` (rollout, eval_policy) imports; the async extra (grpcio) is what the async
+# policy server and robot client import.
 LEROBOT_VENV   := .venv-lerobot
 LEROBOT_STAMP  := $(LEROBOT_VENV)/.installed-stamp
 LEROBOT_PLUGIN := plugins/lerobot_policy_dvac
 
 $(LEROBOT_STAMP): pyproject.toml $(LEROBOT_PLUGIN)/pyproject.toml Makefile
 	test -x $(LEROBOT_VENV)/bin/python || PYENV_VERSION=3.12.1 python3.12 -m venv $(LEROBOT_VENV)
-	$(LEROBOT_VENV)/bin/python -m pip install -q "lerobot[pi,smolvla,diffusion,dataset]==0.6.1" pytest
+	$(LEROBOT_VENV)/bin/python -m pip install -q "lerobot[pi,smolvla,diffusion,dataset,async]==0.6.1" pytest
 	$(LEROBOT_VENV)/bin/python -m pip install -q -e .
 	$(LEROBOT_VENV)/bin/python -m pip install -q -e $(LEROBOT_PLUGIN)
 	$(LEROBOT_VENV)/bin/python -m pip check
