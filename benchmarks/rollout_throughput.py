@@ -78,9 +78,12 @@ class _Profiler:
     """Exclusive wall time per category: a wrapped call's time counts for its category, minus nested ones.
 
     An ``absorb`` category (set-up) takes its whole inclusive time: nothing inside it counts elsewhere.
+    ``clock``: wall time by default; ``time.process_time`` measures this process's CPU time instead (what a
+    loaded machine leaves comparable).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, clock: Callable[[], float] = time.perf_counter) -> None:
+        self.clock = clock
         self.total: dict[str, float] = defaultdict(float)
         self._stack: list[list[float]] = []  # per active call: [time spent in nested wrapped calls]
         self._absorbing = 0
@@ -88,18 +91,18 @@ class _Profiler:
 
     def wrap(self, owner: Any, name: str, category: str, *, absorb: bool = False) -> None:
         original = getattr(owner, name)
-        stack, total = self._stack, self.total
+        stack, total, clock = self._stack, self.total, self.clock
 
         def timed(*a: Any, **k: Any) -> Any:
-            if self._absorbing and not absorb:
+            if self._absorbing:  # inside an absorbing call: it takes the whole time
                 return original(*a, **k)
             self._absorbing += absorb
             stack.append([0.0])
-            t0 = time.perf_counter()
+            t0 = clock()
             try:
                 return original(*a, **k)
             finally:
-                elapsed = time.perf_counter() - t0
+                elapsed = clock() - t0
                 nested = stack.pop()[0]
                 self._absorbing -= absorb
                 total[category] += elapsed if absorb else elapsed - nested
