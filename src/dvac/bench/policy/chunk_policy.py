@@ -69,7 +69,8 @@ class FlowChunkPolicy:
                 batch it came in: a forward pass's float32 rounding depends on its batch size (rows
                 at B = 1..5 differ from the same rows at B = 8 by up to 4.8e-7 at the default model
                 size), not on the other rows' values or a row's position within a block of a fixed
-                size. None: one pass over the batch as given.
+                size. None: one pass over the batch as given. A call with fewer rows may run on a
+                smaller block, :attr:`compute_block`, where that gives the very same bits.
         """
         if not isinstance(model, FlowPolicy):
             raise ValueError(f"model must be a FlowPolicy, got {type(model).__name__}")
@@ -95,8 +96,45 @@ class FlowChunkPolicy:
         if batch_block is not None:
             require_int("batch_block", batch_block, low=1)
         self.batch_block = None if batch_block is None else int(batch_block)
+        self._compute_block: tuple[int, int] | None = None  # (torch threads, rows) once probed
         self._generator = torch.Generator(device="cpu")
         self.reseed(seed)
+
+    @property
+    def compute_block(self) -> int | None:
+        """Rows of the smallest pass that computes every row exactly as a ``batch_block`` pass does (None
+        without ``batch_block``).
+
+        A float32 pass's rounding depends on its number of rows only through the kernels the linear
+        algebra library picks for that shape (their reduction order), not on the rows' values; so a
+        pass of d rows (d dividing ``batch_block``) either gives every row the bits of the full block
+        for all inputs or differs on random ones. The smallest such d is found by a probe on random
+        rows (seeded apart from the policy's generator, which it does not advance) the first time it
+        is needed, and again when the number of torch threads changes: 4 of 8 rows on the 2-core
+        machine's CPU torch, where 1 to 3 rows differ. A call with at most ``batch_block - d`` rows
+        left over then pays ceil(rows / d) passes of d rows instead of a padded pass of
+        ``batch_block``.
+        """
+        if self.batch_block is None:
+            return None
+        threads = torch.get_num_threads()
+        if self._compute_block is None or self._compute_block[0] != threads:
+            self._compute_block = (threads, smallest_equivalent_block(self._probe, self.batch_block))
+        return self._compute_block[1]
+
+    def _probe(self, rows: slice) -> dvac.ChunkOutput:
+        """One unblocked pass over ``rows`` of a fixed random batch of ``batch_block`` rows (the probe of
+        :attr:`compute_block`)."""
+        config = self.model.config
+        block = int(self.batch_block)
+        rng = np.random.default_rng(0x5EED)
+        stats = self.model.stats
+        obs = (stats.obs_mean + stats.obs_std * rng.standard_normal((block, config.obs_dim))).astype(np.float32)
+        prev = (stats.obs_mean + stats.obs_std * rng.standard_normal((block, config.obs_dim))).astype(np.float32)
+        noise = rng.standard_normal((block, config.chunk_size, config.action_dim)).astype(np.float32)
+        tasks = rng.integers(0, config.num_tasks, block)
+        return self._single_pass(obs[rows], prev[rows] if config.use_prev_obs else None,
+                                 tasks[rows] if config.num_tasks > 1 else None, noise[rows], None)
 
     @property
     def chunk_size(self) -> int:
@@ -151,6 +189,13 @@ class FlowChunkPolicy:
         batch = obs_array.shape[0]
         if self.batch_block is not None and (batch != self.batch_block or _num_samples(num_samples, noise) > 1):
             return self._in_blocks(obs_array, prev_obs, task_index, noise, num_samples)
+        return self._single_pass(obs_array, prev_obs, task_index, noise, num_samples)
+
+    def _single_pass(
+        self, obs_array: np.ndarray, prev_obs: Any, task_index: Any, noise: Any, num_samples: int | None
+    ) -> dvac.ChunkOutput:
+        """:meth:`predict_chunk` as one network pass over the (B, O) float32 ``obs_array`` as given."""
+        batch = obs_array.shape[0]
         obs_tensor, prev_tensor, task_tensor = self._conditioning(obs_array, prev_obs, task_index)
         with torch.inference_mode():
             obs_features = self.model.encode_observation(obs_tensor, prev_tensor, task_tensor)
@@ -222,8 +267,10 @@ class FlowChunkPolicy:
     ) -> dvac.ChunkOutput:
         """:meth:`predict_chunk` over blocks of ``batch_block`` rows (the last one zero-padded), reassembled.
 
-        The noise a call without ``noise`` would draw from the generator is drawn first, for the real
-        rows only, so the generator advances exactly as in an unblocked call.
+        Rows left over after the full blocks run on passes of :attr:`compute_block` rows (the last one
+        zero-padded) when fewer of them than a full block hold them, else on one padded full block: the
+        same bits either way. The noise a call without ``noise`` would draw from the generator is drawn
+        first, for the real rows only, so the generator advances exactly as in an unblocked call.
         """
         block, batch = int(self.batch_block), obs.shape[0]
         config = self.model.config
@@ -249,14 +296,13 @@ class FlowChunkPolicy:
             )
             return _as_samples(flat, batch, n_samples)
         parts = []
-        for start in range(0, max(batch, 1), block):
-            rows = slice(start, min(start + block, batch))
-            def pad(value: Any, rows: slice = rows) -> Any:
-                return None if value is None else _pad_rows(np.asarray(value)[rows], block)
-            out = self.predict_chunk(pad(obs), prev_obs=pad(prev_obs), task_index=pad(task_index),
-                                     noise=pad(noise), num_samples=num_samples)
-            parts.append((rows.stop - rows.start, out))
-        return _concatenate_outputs(parts, block)
+        for start, size in _pass_layout(batch, block, int(self.compute_block or block)):
+            rows = slice(start, min(start + size, batch))
+            def pad(value: Any, rows: slice = rows, size: int = size) -> Any:
+                return None if value is None else _pad_rows(np.asarray(value)[rows], size)
+            out = self._single_pass(pad(obs), pad(prev_obs), pad(task_index), pad(noise), num_samples)
+            parts.append((rows.stop - rows.start, size, out))
+        return _concatenate_outputs(parts)
 
 
 def _unpack_observation_dict(
@@ -301,14 +347,60 @@ def _pad_rows(array: np.ndarray, rows: int) -> np.ndarray:
     return np.concatenate([array, padding])
 
 
-def _concatenate_outputs(parts: list[tuple[int, dvac.ChunkOutput]], block: int) -> dvac.ChunkOutput:
-    """One ChunkOutput from per-block outputs: the first ``n`` rows of every per-row field of each block."""
-    first = parts[0][1]
+def _concatenate_outputs(parts: list[tuple[int, int, dvac.ChunkOutput]]) -> dvac.ChunkOutput:
+    """One ChunkOutput from per-pass outputs ``(n, rows of the pass, output)``: the first ``n`` rows of every
+    per-row field of each pass."""
+    first_size, first = parts[0][1], parts[0][2]
     fields = {}
     for field in dataclasses.fields(first):
         value = getattr(first, field.name)
-        if isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == block:
-            fields[field.name] = np.concatenate([getattr(out, field.name)[:n] for n, out in parts])
+        if isinstance(value, np.ndarray) and value.ndim >= 1 and value.shape[0] == first_size:
+            fields[field.name] = np.concatenate([getattr(out, field.name)[:n] for n, _, out in parts])
         else:
             fields[field.name] = value
     return dataclasses.replace(first, **fields)
+
+
+def _pass_layout(batch: int, block: int, small: int) -> list[tuple[int, int]]:
+    """``(first row, rows of the pass)`` covering ``batch`` rows: full passes of ``block`` rows, then the
+    rest on ceil(rest / small) passes of ``small`` rows when those hold fewer rows than one ``block``
+    pass, else on one (padded) ``block`` pass. A call of 0 rows gets one padded pass (its empty output)."""
+    layout = [(start, block) for start in range(0, batch - batch % block, block)]
+    start, rest = batch - batch % block, batch % block
+    if rest or not batch:
+        passes = -(-rest // small)
+        if passes * small < block:
+            layout += [(start + i * small, small) for i in range(max(passes, 1))]
+        else:
+            layout.append((start, block))
+    return layout
+
+
+def smallest_equivalent_block(run: Any, block: int) -> int:
+    """The smallest d dividing ``block`` whose passes over ``block`` rows, d rows at a time, reproduce one
+    pass over all of them bit for bit (``block`` itself when no smaller one does).
+
+    ``run(rows: slice) -> ChunkOutput`` computes one pass over those rows of a fixed batch of ``block`` rows.
+    Every array field (actions, variance, estimates, samples) must be equal, bitwise, NaN for NaN.
+    """
+    reference = run(slice(0, block))
+    for d in range(1, block):
+        if block % d:
+            continue
+        parts = [(d, d, run(slice(start, start + d))) for start in range(0, block, d)]
+        if _bitwise_equal(_concatenate_outputs(parts), reference):
+            return d
+    return block
+
+
+def _bitwise_equal(a: dvac.ChunkOutput, b: dvac.ChunkOutput) -> bool:
+    """Whether every field of two outputs holds the same values (arrays: same dtype, shape and bytes)."""
+    for field in dataclasses.fields(a):
+        x, y = getattr(a, field.name), getattr(b, field.name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            x, y = np.asarray(x), np.asarray(y)
+            if x.dtype != y.dtype or x.shape != y.shape or x.tobytes() != y.tobytes():
+                return False
+        elif x != y:
+            return False
+    return True
