@@ -248,9 +248,44 @@ def prepare_units(units: Sequence[WorkUnit], *, redo: bool = False) -> None:
 
 
 def evaluate_units(units: list[WorkUnit], runner: Runner, *, progress: bool = True) -> None:
+    """Run every unit on ``runner``, the dearest first (:func:`schedule`); each unit's episodes are its own,
+    whatever the order."""
     with EpisodeProgress(units, progress):
-        for _unit, _result in runner.run(run_unit, units):
+        for _unit, _result in runner.run(run_unit, schedule(units)):
             pass
+
+
+LOOKAHEAD_COST = 40.0
+"""A simulator-backed strategy's cost per episode step, in plain episode steps: ``oracle-hindsight`` steps
+5 candidates x 32 look-ahead steps (and their policy calls) at each decision."""
+
+POLICY_COST = 4.0
+"""One policy query per step per environment, in plain environment steps (a call of the benchmark's policy
+on a block of 8 rows costs about as much CPU as 4 x 8 environment steps)."""
+
+
+def unit_cost(unit: WorkUnit) -> float:
+    """A rough relative estimate of a unit's CPU time (seeds x per-step cost), to order the units; never
+    part of a result. Per step: an environment step, plus the method's queries per step (fixed-N: 1/N;
+    temporal ensembling and the shadow oracle: every step; the adaptive ones: about 1/4) x samples x
+    :data:`POLICY_COST`; a method that needs the simulator costs :data:`LOOKAHEAD_COST` steps per step."""
+    spec = parse_method(unit.method)
+    if spec.needs.simulator:
+        return len(unit.seeds) * LOOKAHEAD_COST
+    if spec.kind == "fixed":
+        per_step = 1.0 / spec.config.n
+    elif spec.kind in ("te", "oracle-shadow"):
+        per_step = 1.0
+    else:
+        per_step = 0.25
+    return len(unit.seeds) * (1.0 + POLICY_COST * spec.needs.samples * per_step)
+
+
+def schedule(units: Sequence[WorkUnit]) -> list[WorkUnit]:
+    """The order to start ``units`` in: longest first by :func:`unit_cost` (ties in the plan's order), so
+    that a pool of workers ends on short units together instead of one worker finishing the dearest unit
+    (the hindsight oracle, last in the plan) while the others idle."""
+    return sorted(units, key=unit_cost, reverse=True)
 
 
 _WAY_OUT = "use another --run-dir"
