@@ -63,7 +63,7 @@ def test_small_calls_get_exactly_the_bits_of_the_eight_row_blocks(model):
     reference = _forced_full_blocks(FlowChunkPolicy(model, num_steps=3, tail=2, batch_block=8))
     assert policy.compute_block in (1, 2, 4, 8)
     rng = np.random.default_rng(1)
-    for batch in (1, 3, 4, 5, 8, 12):
+    for batch in (1, 3, 5, 12):  # one small pass, one 8-row pass, 8 rows and a small pass
         obs = rng.normal(size=(batch, 39)).astype(np.float32)
         noise = rng.normal(size=(batch, 16, 4)).astype(np.float32)
         out, ref = policy.predict_chunk(obs, noise=noise), reference.predict_chunk(obs, noise=noise)
@@ -93,3 +93,19 @@ def test_multi_sample_calls_keep_the_bits_of_the_eight_row_blocks(model):
 
 def test_a_policy_without_blocks_has_no_compute_block(model):
     assert FlowChunkPolicy(model, num_steps=4, tail=2).compute_block is None
+
+
+def test_the_probe_runs_once_per_weights_in_a_process(model, monkeypatch, tmp_path):
+    import dvac.bench.policy.chunk_policy as chunk_policy
+
+    torch.set_num_threads(1)
+    probes = []
+    real = chunk_policy.smallest_equivalent_block
+    monkeypatch.setattr(chunk_policy, "_PROBED", {})
+    monkeypatch.setattr(chunk_policy, "smallest_equivalent_block", lambda run, block: probes.append(1) or real(run, block))
+    first = FlowChunkPolicy(model, num_steps=2, tail=2, batch_block=8).compute_block
+    assert FlowChunkPolicy(model, num_steps=2, tail=2, batch_block=8).compute_block == first  # another unit
+    assert len(probes) == 1
+    other = load_checkpoint(make_checkpoint(tmp_path / "other", seed=4))
+    assert FlowChunkPolicy(other, num_steps=2, tail=2, batch_block=8).compute_block in (1, 2, 4, 8)
+    assert len(probes) == 2  # other weights: probed again

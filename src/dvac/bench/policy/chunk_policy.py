@@ -108,18 +108,23 @@ class FlowChunkPolicy:
         A float32 pass's rounding depends on its number of rows only through the kernels the linear
         algebra library picks for that shape (their reduction order), not on the rows' values; so a
         pass of d rows (d dividing ``batch_block``) either gives every row the bits of the full block
-        for all inputs or differs on random ones. The smallest such d is found by a probe on random
-        rows (seeded apart from the policy's generator, which it does not advance) the first time it
-        is needed, and again when the number of torch threads changes: 4 of 8 rows on the 2-core
-        machine's CPU torch, where 1 to 3 rows differ. A call with at most ``batch_block - d`` rows
-        left over then pays ceil(rows / d) passes of d rows instead of a padded pass of
+        for all inputs or differs on random ones. Such a d (:func:`smallest_equivalent_block`) is found
+        by a probe on random rows (seeded apart from the policy's generator, which it does not advance)
+        the first time it is needed for these weights in this process, and again when the number of
+        torch threads changes: 4 of 8 rows on the 2-core machine's CPU torch, where 1 to 3 rows differ.
+        A call with at most ``batch_block - d`` rows left over then pays ceil(rows / d) passes of d rows
+        instead of a padded pass of
         ``batch_block``.
         """
         if self.batch_block is None:
             return None
         threads = torch.get_num_threads()
         if self._compute_block is None or self._compute_block[0] != threads:
-            self._compute_block = (threads, smallest_equivalent_block(self._probe, self.batch_block))
+            key = (_weights_digest(self.model), self.num_steps, self.tail, self.return_estimates, self.batch_block,
+                   threads)
+            if key not in _PROBED:  # the same weights in the same process: every unit of a case
+                _PROBED[key] = smallest_equivalent_block(self._probe, self.batch_block)
+            self._compute_block = (threads, _PROBED[key])
         return self._compute_block[1]
 
     def _probe(self, rows: slice) -> dvac.ChunkOutput:
@@ -376,21 +381,38 @@ def _pass_layout(batch: int, block: int, small: int) -> list[tuple[int, int]]:
     return layout
 
 
+_PROBED: dict[tuple[Any, ...], int] = {}
+"""compute_block per (weights digest, M, L, estimates, batch_block, torch threads), probed once per process."""
+
+
+def _weights_digest(model: torch.nn.Module) -> str:
+    """SHA-256 of a model's parameters and buffers (names, dtypes, shapes, bytes)."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for name, tensor in model.state_dict().items():
+        array = tensor.detach().cpu().contiguous().numpy()
+        digest.update(f"{name}:{array.dtype}:{array.shape};".encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
 def smallest_equivalent_block(run: Any, block: int) -> int:
-    """The smallest d dividing ``block`` whose passes over ``block`` rows, d rows at a time, reproduce one
-    pass over all of them bit for bit (``block`` itself when no smaller one does).
+    """A d dividing ``block`` whose passes over ``block`` rows, d rows at a time, reproduce one pass over all
+    of them bit for bit: the divisors are tried from the largest down and the search stops at the first
+    that differs (``block`` itself when the largest already differs).
 
     ``run(rows: slice) -> ChunkOutput`` computes one pass over those rows of a fixed batch of ``block`` rows.
     Every array field (actions, variance, estimates, samples) must be equal, bitwise, NaN for NaN.
     """
     reference = run(slice(0, block))
-    for d in range(1, block):
-        if block % d:
-            continue
+    best = block
+    for d in sorted((d for d in range(1, block) if block % d == 0), reverse=True):
         parts = [(d, d, run(slice(start, start + d))) for start in range(0, block, d)]
-        if _bitwise_equal(_concatenate_outputs(parts), reference):
-            return d
-    return block
+        if not _bitwise_equal(_concatenate_outputs(parts), reference):
+            break
+        best = d
+    return best
 
 
 def _bitwise_equal(a: dvac.ChunkOutput, b: dvac.ChunkOutput) -> bool:
