@@ -23,6 +23,11 @@ Then the per-stage totals over all methods, which is the evaluation stage of ``m
         --task peg-insert-side --episodes 8 --steps 150
 
 Shares and the CPU seconds of one run compare across methods; absolute seconds vary with the machine.
+
+``--ab`` runs every method twice, side by side (A then B, per method): A with every policy pass on the full
+8-row block (as before :attr:`~dvac.bench.policy.FlowChunkPolicy.compute_block`), B as the code runs now,
+and prints both CPU times and B / A per method and in all; the two sides' episodes must be identical (it
+checks every record, wall-clock fields aside) or the script stops.
 """
 
 from __future__ import annotations
@@ -69,6 +74,15 @@ def _wrap_stages(prof: _Profiler) -> None:
     prof.wrap(ChunkExecutor, "act", "executor")
 
 
+def _full_blocks(on: bool) -> Any:
+    """Patch (on) or restore FlowChunkPolicy.compute_block to the full block (the A side of --ab)."""
+    from dvac.bench.policy import FlowChunkPolicy
+
+    if not hasattr(_full_blocks, "original"):
+        _full_blocks.original = FlowChunkPolicy.compute_block
+    FlowChunkPolicy.compute_block = property(lambda self: self.batch_block) if on else _full_blocks.original
+
+
 def profile_method(args: argparse.Namespace, method: str, run_dir: Path) -> dict[str, Any]:
     """One unit of ``method``: CPU seconds per stage, its total, and the unit's recorded counts."""
     from dvac.bench.envs import evaluation_seeds
@@ -89,8 +103,10 @@ def profile_method(args: argparse.Namespace, method: str, run_dir: Path) -> dict
     stages = defaultdict(float, prof.total)
     stages["rest"] = total - sum(v for k, v in stages.items() if k != "rest")
     recs = read_jsonl(unit.path)
+    wall = {"inference_time_s", "sim_time_s"}
+    lines = [{k: v for k, v in r.items() if k not in wall} for r in recs]
     return {"total": total, "stages": dict(stages), "episodes": len(recs), "steps": sum(r["steps"] for r in recs),
-            "calls": sum(r["policy_calls"] for r in recs), "nfe": sum(r["nfe"] for r in recs)}
+            "calls": sum(r["policy_calls"] for r in recs), "nfe": sum(r["nfe"] for r in recs), "lines": lines}
 
 
 def main() -> None:
@@ -103,6 +119,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=8, help="layout seeds per method (default 8)")
     parser.add_argument("--steps", type=int, default=150, help="episode step limit (default 150)")
     parser.add_argument("--num-envs", type=int, default=8, help="environments per unit (default 8, the preset's)")
+    parser.add_argument("--ab", action="store_true", help="A: full 8-row passes, B: compute blocks (see above)")
     args = parser.parse_args()
     import torch
 
@@ -116,9 +133,27 @@ def main() -> None:
         f"{s:>10s}" for s in STAGES)
     print(header)
     sums: dict[str, float] = defaultdict(float)
+    ab = defaultdict(float)
     with tempfile.TemporaryDirectory() as tmp:
         for method in methods:
+            if args.ab:
+                _full_blocks(True)
+                try:
+                    base = profile_method(args, method, Path(tmp) / f"A-{method}")
+                finally:
+                    _full_blocks(False)
             out = profile_method(args, method, Path(tmp) / method)
+            if args.ab:
+                if base["lines"] != out["lines"]:
+                    sys.exit(f"{method}: the episodes of A (8-row passes) and B differ")
+                ab["A"] += base["total"]
+                ab["B"] += out["total"]
+                ab["A policy"] += base["stages"].get("policy", 0.0)
+                ab["B policy"] += out["stages"].get("policy", 0.0)
+                print(f"{'  A: 8-row passes':22s} {base['total']:7.2f} CPU s, policy {base['stages'].get('policy', 0):6.2f}; "
+                      f"B: {out['total']:7.2f}, policy {out['stages'].get('policy', 0):6.2f}; B / A "
+                      f"{out['total'] / base['total']:.3f} (policy {out['stages'].get('policy', 0) / max(base['stages'].get('policy', 0), 1e-9):.3f}); "
+                      "episodes identical")
             total = out["total"]
             shares = " ".join(f"{100 * out['stages'].get(s, 0.0) / total:9.1f}%" for s in STAGES)
             print(f"{method:22s} {total:7.2f} {out['steps']:6d} {1000 * total / max(out['steps'], 1):7.2f} "
@@ -128,6 +163,9 @@ def main() -> None:
                 sums[s] += out["stages"].get(s, 0.0)
     shares = " ".join(f"{100 * sums[s] / sums['total']:9.1f}%" for s in STAGES)
     print(f"{'all methods':22s} {sums['total']:7.2f} {'':6s} {'':7s} {'':6s} {shares}")
+    if args.ab:
+        print(f"A (8-row passes) {ab['A']:.2f} CPU s (policy {ab['A policy']:.2f}), B {ab['B']:.2f} (policy "
+              f"{ab['B policy']:.2f}): B / A {ab['B'] / ab['A']:.3f} (policy {ab['B policy'] / ab['A policy']:.3f})")
 
 
 if __name__ == "__main__":
