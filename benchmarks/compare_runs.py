@@ -7,9 +7,9 @@ Compares run directories A and B (e.g. the same ``dvac bench`` command run with 
   between any two runs); every other field (success, steps, calls, exec lengths, traces with their
   variances, fingerprints) must be equal;
 * ``data/`` and ``checkpoints/``: every file's SHA-256 (the Parquet demonstrations, the weights), except
-  JSON documents, which are compared parsed, without their wall-clock fields (:data:`TIMED_KEYS`: the
-  collection's and training's seconds and samples per second) and with each run's own directory replaced
-  by ``<run>`` (``train_result.json`` names its checkpoint directory).
+  JSON documents, which are compared parsed, without their wall-clock fields and locations
+  (:data:`TIMED_KEYS`: the collection's and training's seconds and samples per second, the checkpoint's
+  directory) and with each run's own directory replaced by ``<run>``.
 
 Prints one line per difference (the first few per file) and a summary; exit code 0 only when the runs match.
 
@@ -28,8 +28,9 @@ from typing import Any
 WALL_CLOCK_FIELDS = frozenset({"inference_time_s", "sim_time_s", "latency_s"})
 """Fields of an episode record (or of its trace entries) that hold measured seconds."""
 
-TIMED_KEYS = frozenset({"wall_time_s", "samples_per_s", "collection_time_s"})
-"""Keys of the JSON documents under data/ and checkpoints/ that hold measured wall-clock quantities."""
+TIMED_KEYS = frozenset({"wall_time_s", "samples_per_s", "collection_time_s", "checkpoint_dir"})
+"""Keys of the JSON documents under data/ and checkpoints/ that hold measured wall-clock quantities, or where
+a file was written (``checkpoint_dir``: a run may reuse another's copied checkpoint)."""
 
 MAX_SHOWN = 5
 
