@@ -12,6 +12,14 @@ its success minus the *null curve* at its own mean executed length N_exec: the n
 :data:`dvac.execution.NULL_MODEL` in the strategy registry: random lengths) sorted by their measured mean N_exec and joined linearly in
 ``log N_exec`` (no envelope), clamped (and flagged) outside their range; it needs >= 2 random methods.
 
+The envelope's point estimate is biased against every method: the maximum of noisy fixed points sits above
+the true curve, so a fixed horizon on the true frontier reads negative. The **cross-fitted gap**
+(:func:`crossfit_frontier_at`, key ``"xfit"``) removes that bias: the layout seeds are split in two halves
+(``DEFAULT_SPLITS`` balanced random splits, fixed by the case's bootstrap stream); the horizons on the
+envelope are chosen on one half and the frontier through *those* horizons is read on the other half's
+seeds, as is the method's own success and cost; the two directions and the splits are averaged. A fixed
+horizon's own cross-fitted gap is its calibration: ~0 in expectation where it lies on the true frontier.
+
 Uncertainty: a paired bootstrap over layout seeds. Each resample draws the case's seeds with
 replacement (multinomial counts ``W``, shape ``(B, S)``); every method of the case is re-averaged on the
 same drawn seeds, and every fixed point, the envelope and the null curve are recomputed inside each
@@ -38,7 +46,7 @@ __all__ = [
     "AXES", "AXIS_LABELS", "HEADLINE_AXIS", "DEFAULT_RESAMPLES", "DEFAULT_BOOTSTRAP_SEED", "DEFAULT_BASELINE",
     "BELOW", "WITHIN", "ABOVE", "POSITION_NAMES", "envelope_indices", "frontier_at", "null_curve_at",
     "CaseData", "case_data", "omitted_axes", "bootstrap_stream", "resample_weights", "case_means", "case_frontier",
-    "pool_cases",
+    "pool_cases", "DEFAULT_SPLITS", "split_masks", "crossfit_frontier_at", "crossfit_gaps", "GAP_KEYS",
 ]
 
 AXES = ("calls", "nfe", "calls_per_100_steps")
@@ -51,6 +59,11 @@ DEFAULT_RESAMPLES = 2000
 DEFAULT_BOOTSTRAP_SEED = 0
 DEFAULT_BASELINE = "fixed-4"
 """The named default fixed baseline of the paper-style table (openpi's LIBERO replan_steps is 5 of 10)."""
+DEFAULT_SPLITS = 8
+"""Random half-splits of the layout seeds averaged by the cross-fitted gap (each split read both ways)."""
+GAP_KEYS = (*AXES, "null", "xfit")
+"""The resampled gaps kept per method in ``case_frontier(...)["boot"]``: every cost axis (today's envelope),
+the null gap and the cross-fitted frontier gap on the headline axis."""
 BELOW, WITHIN, ABOVE = -1, 0, 1
 """Where a query cost lies relative to a curve's points (below the first, inside, above the last)."""
 POSITION_NAMES = {BELOW: "below", WITHIN: "within", ABOVE: "above"}
@@ -192,6 +205,71 @@ def null_curve_at(mean_n_exec: Any, successes: Any, query: Any) -> tuple[np.ndar
     return (values[0], position[0]) if one else (values, position)
 
 
+def split_masks(n_seeds: int, splits: int, seed: Sequence[int] | int) -> np.ndarray:
+    """bool (K, 2, S): ``K`` balanced random half-splits of ``S`` seeds; ``[k, 1]`` is the complement of ``[k, 0]``.
+
+    A seed (not a draw) belongs to one half, so a bootstrap resample's copies of a seed stay together."""
+    n_seeds = require_int("n_seeds", n_seeds, low=2)
+    splits = require_int("splits", splits, low=1)
+    rng = np.random.default_rng(seed)
+    first = np.zeros((splits, n_seeds), dtype=bool)
+    for k in range(splits):
+        first[k, rng.permutation(n_seeds)[: n_seeds // 2]] = True
+    return np.stack([first, ~first], axis=1)
+
+
+def crossfit_frontier_at(costs: Any, successes: Any, query: Any) -> np.ndarray:
+    """The frontier of each half read through the horizons the *other* half's envelope chose.
+
+    Args:
+        costs: (K, 2, B, F) mean cost of each fixed horizon on half ``h`` of split ``k`` (> 0; nan = absent).
+        successes: same shape, the horizons' success rates on that half.
+        query: (K, 2, B, Q) costs at which to read half ``h``'s frontier (the method's own cost on that half).
+
+    Returns:
+        float64 (K, 2, B, Q): log-linear through half ``h``'s own points of the horizons on half ``1 - h``'s
+        envelope, clamped at both ends as in :func:`frontier_at` (no envelope is taken on half ``h``: its
+        noise does not choose its own maximum). nan where no chosen horizon has a point on half ``h``.
+    """
+    c = np.asarray(costs, dtype=np.float64)
+    s = np.asarray(successes, dtype=np.float64)
+    q = np.asarray(query, dtype=np.float64)
+    if c.ndim != 4 or c.shape[1] != 2 or s.shape != c.shape or q.shape[:3] != c.shape[:3] or q.ndim != 4:
+        raise ValueError(f"costs and successes must be (K, 2, B, F) and query (K, 2, B, Q), got costs {c.shape}, "
+                         f"successes {s.shape}, query {q.shape}")
+    k, _, b, f = c.shape
+    c2, s2, q2 = c.reshape(-1, f), s.reshape(-1, f), q.reshape(-1, q.shape[-1])
+    _batched(c2, s2, q2)  # the same checks as frontier_at (cost > 0)
+    order, keep = _envelope(c2, s2)
+    chosen = np.zeros_like(keep)
+    np.put_along_axis(chosen, order, keep, axis=1)  # back to horizon order
+    chosen = chosen.reshape(k, 2, b, f)[:, ::-1].reshape(-1, f)  # half h reads the other half's choice
+    valid = np.isfinite(c2) & np.isfinite(s2) & chosen
+    cc = np.where(valid, c2, np.inf)
+    own = np.argsort(cc, axis=1, kind="stable")
+    values, _ = _loglinear(_log(np.take_along_axis(cc, own, 1)), np.take_along_axis(np.where(valid, s2, 0.0), own, 1),
+                           np.take_along_axis(valid, own, 1), _log(q2))
+    return values.reshape(q.shape)
+
+
+def crossfit_gaps(costs: Any, successes: Any, query_costs: Any, query_successes: Any) -> np.ndarray:
+    """Cross-fitted frontier gaps: per half, the query's success minus :func:`crossfit_frontier_at`, averaged
+    over both halves of every split.
+
+    Args:
+        costs, successes: (K, 2, B, F) the fixed horizons per half (see :func:`crossfit_frontier_at`).
+        query_costs, query_successes: (K, 2, B, Q) the queried methods' cost and success on the same halves.
+
+    Returns:
+        float64 (B, Q): the mean over the halves with a finite gap (nan where none has one).
+    """
+    s_q = np.asarray(query_successes, dtype=np.float64)
+    gap = s_q - crossfit_frontier_at(costs, successes, query_costs)
+    finite = np.isfinite(gap)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(finite, gap, 0.0).sum(axis=(0, 1)) / finite.sum(axis=(0, 1))
+
+
 @dataclass(frozen=True, eq=False)
 class CaseData:
     """Per-episode numbers of one case, methods by layout seed. ``M`` methods, ``S`` seeds (the union)."""
@@ -310,12 +388,13 @@ def _gap_entry(at: np.ndarray, gap: np.ndarray, pos: np.ndarray, i: int, at_name
 
 
 def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_BOOTSTRAP_SEED,
-                  baseline: str = DEFAULT_BASELINE) -> dict[str, Any]:
+                  baseline: str = DEFAULT_BASELINE, splits: int = DEFAULT_SPLITS) -> dict[str, Any]:
     """Frontier gaps, null gaps and the baseline deltas of every method of one case, with bootstrap CIs.
 
     Args:
         data: the case (:func:`case_data`). resamples: bootstrap resamples B. seed: with the case's names, the
             bootstrap's stream (:func:`bootstrap_stream`). baseline: the fixed method of ``vs_baseline``.
+            splits: the half-splits of the cross-fitted gap (:func:`split_masks`, from the same stream).
 
     A CI is the 2.5 / 97.5 percentile of the resampled gaps; it is None when fewer than max(10, B / 2)
     resamples give a finite gap (e.g. a method on very few seeds), and for a gap that is itself nan.
@@ -325,11 +404,14 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         and the envelope (point estimates), both empty with an ``"omitted"`` note on an axis of
         :func:`omitted_axes` (whose ``frontier[axis]`` entries are None); ``curves["null"]``: the random
         points. ``methods[name]``: ``kind, success, n_exec, <axis> (mean cost), frontier[axis] = {success_at_cost, gap, ci95,
-        position}, null (or None), vs_baseline (or None)``. ``boot[name]``: the resampled gaps, (B,) per
-        key ``<axis>`` and ``"null"``, for :func:`pool_cases` (not JSON; drop before writing).
+        position}, xfit (the cross-fitted gap on the headline axis: {success_at_cost, gap, ci95}, or None),
+        null (or None), vs_baseline (or None)``. ``boot[name]``: the resampled gaps, (B,) per key of
+        :data:`GAP_KEYS`, for :func:`pool_cases` (not JSON; drop before writing).
     """
-    weights = resample_weights(data.seeds.size, resamples,
-                               bootstrap_stream(seed, data.task, data.condition, data.train_seed))
+    stream = bootstrap_stream(seed, data.task, data.condition, data.train_seed)
+    weights = resample_weights(data.seeds.size, resamples, stream)
+    splits = require_int("splits", splits, low=1)
+    halves = split_masks(data.seeds.size, splits, [*stream, zlib.crc32(b"xfit")]) if data.seeds.size >= 2 else None
     roles = np.array([kind_role(k) for k in data.kinds])  # the registry's role of each method's strategy
     fixed = np.flatnonzero(roles == FIXED)
     random_ = np.flatnonzero(roles == NULL_MODEL)
@@ -341,7 +423,7 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         base = None  # the paper-style table compares with a fixed horizon only
     n_rows, n_methods = weights.shape[0], len(data.methods)
     out = {k: np.full((n_rows, n_methods), np.nan) for k in ("success", "n_exec", *AXES)}
-    gap = {k: np.full((n_rows, n_methods), np.nan) for k in (*AXES, "null", "d_success", "d_calls_pct")}
+    gap = {k: np.full((n_rows, n_methods), np.nan) for k in (*GAP_KEYS, "d_success", "d_calls_pct")}
     at = {k: np.full((n_rows, n_methods), np.nan) for k in (*AXES, "null")}
     pos = {k: np.zeros((n_rows, n_methods), np.int8) for k in (*AXES, "null")}
     # Methods sharing a seed set share one restricted resample; usually every method has every seed.
@@ -358,6 +440,13 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
                 val, where = frontier_at(means[axis][:, fixed], means["success"][:, fixed], means[axis][:, idx])
                 at[axis][:, idx], pos[axis][:, idx] = val, where
                 gap[axis][:, idx] = means["success"][:, idx] - val
+            if halves is not None:  # (K, 2, 1 + B, S) weights: each resample restricted to each half
+                w = weights[None, None] * halves[:, :, None, :] * data.mask[idx[0]]
+                half = case_means(data, w.reshape(-1, data.seeds.size))
+                shape = (splits, 2, n_rows, -1)
+                gap["xfit"][:, idx] = crossfit_gaps(
+                    half[HEADLINE_AXIS][:, fixed].reshape(shape), half["success"][:, fixed].reshape(shape),
+                    half[HEADLINE_AXIS][:, idx].reshape(shape), half["success"][:, idx].reshape(shape))
         if random_.size >= 2:
             val, where = null_curve_at(means["n_exec"][:, random_], means["success"][:, random_], means["n_exec"][:, idx])
             at["null"][:, idx], pos["null"][:, idx] = val, where
@@ -374,6 +463,10 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         row.update({axis: float(out[axis][0, i]) for axis in AXES})
         row["frontier"] = {axis: None if not fixed.size or axis in omitted else _gap_entry(
             at[axis], gap[axis], pos[axis], i, "success_at_cost") for axis in AXES}
+        finite = bool(np.isfinite(gap["xfit"][0, i]))
+        row["xfit"] = None if not fixed.size or halves is None else {
+            "success_at_cost": float(out["success"][0, i] - gap["xfit"][0, i]), "gap": float(gap["xfit"][0, i]),
+            "ci95": _ci(gap["xfit"][1:, i]) if finite else None}
         row["null"] = None if random_.size < 2 or roles[i] == NULL_MODEL else _gap_entry(
             at["null"], gap["null"], pos["null"], i, "success_at_n_exec")
         row["vs_baseline"] = None if base is None else {
@@ -394,7 +487,7 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
     curves["null"] = {"random_points": sorted(
         ({"method": data.methods[i], "n_exec": float(point["n_exec"][0, i]), "success": float(point["success"][0, i])}
          for i in random_), key=lambda p: p["n_exec"])}
-    boot = {name: {k: gap[k][1:, i] for k in (*AXES, "null")} for i, name in enumerate(data.methods)}
+    boot = {name: {k: gap[k][1:, i] for k in GAP_KEYS} for i, name in enumerate(data.methods)}
     return {"task": data.task, "condition": data.condition, "train_seed": data.train_seed,
             "n_seeds": int(data.seeds.size), "curves": curves,
             "methods": methods, "boot": boot}
@@ -407,17 +500,17 @@ def pool_cases(cases: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
     resampled independently, within each case), so it is a bootstrap of the mean of the case gaps.
 
     Returns:
-        ``[{"method", "kind", "cases", "frontier": {axis: {gap, ci95, cases}}, "null": {gap, ci95, cases}
-        or None}]`` in first-seen order.
+        ``[{"method", "kind", "cases", "frontier": {axis: {gap, ci95, cases}}, "xfit": {gap, ci95, cases} or
+        None, "null": {gap, ci95, cases} or None}]`` in first-seen order.
     """
     names = list(dict.fromkeys(m for case in cases for m in case["methods"]))
     pooled = []
     for name in names:
         having = [c for c in cases if name in c["methods"]]
         entry: dict[str, Any] = {"method": name, "kind": having[0]["methods"][name]["kind"], "cases": len(having)}
-        for key in (*AXES, "null"):
-            entries = [(c, c["methods"][name]["null"] if key == "null" else c["methods"][name]["frontier"][key])
-                       for c in having]
+        for key in GAP_KEYS:
+            entries = [(c, c["methods"][name].get(key) if key in ("null", "xfit")
+                        else c["methods"][name]["frontier"][key]) for c in having]
             used = [c for c, e in entries if e is not None and np.isfinite(e["gap"])]
             points = [e["gap"] for _, e in entries if e is not None and np.isfinite(e["gap"])]
             if not used:
@@ -425,8 +518,8 @@ def pool_cases(cases: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
             else:
                 boot = np.mean(np.stack([c["boot"][name][key] for c in used]), axis=0)
                 result = {"gap": float(np.mean(points)), "ci95": _ci(boot), "cases": len(used)}
-            if key == "null":
-                entry["null"] = result
+            if key in ("null", "xfit"):
+                entry[key] = result
             else:
                 entry.setdefault("frontier", {})[key] = result
         pooled.append(entry)

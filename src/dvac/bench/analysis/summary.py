@@ -16,6 +16,7 @@ from dvac.bench.analysis.frontier import (
     DEFAULT_BASELINE,
     DEFAULT_BOOTSTRAP_SEED,
     DEFAULT_RESAMPLES,
+    DEFAULT_SPLITS,
     HEADLINE_AXIS,
     case_data,
     case_frontier,
@@ -24,11 +25,11 @@ from dvac.bench.analysis.frontier import (
 from dvac.bench.analysis.reaction import reaction_summary
 from dvac.bench.analysis.run import Run, unique
 from dvac.bench.stats import holm_adjust, paired_breakdown, wilson_interval
-from dvac.execution import FIXED
+from dvac.execution import FIXED, kind_role
 from dvac.rundir import UnitKey
 
 __all__ = ["DEFAULT_LATENCY_S", "FRONTIER_METHOD", "task_time_s", "summarize", "latency_table", "case_key", "case_title", "task_cell",
-           "frontier_cases"]
+           "frontier_cases", "calibration_rows", "XFIT_METHOD"]
 
 DEFAULT_LATENCY_S = 0.1
 """Hypothetical policy latency for the latency-aware task time: roughly a pi0-sized model per call."""
@@ -60,6 +61,13 @@ FRONTIER_METHOD = (
     "95 % CIs: paired bootstrap over layout seeds (the same resampled seeds for every method of a case; every "
     "fixed point, the envelope and the null curve recomputed in each resample; percentile interval)."
 )
+XFIT_METHOD = (
+    f"cross-fitted frontier gap = the mean over {DEFAULT_SPLITS} random half-splits of the layout seeds, read both "
+    "ways, of (success on one half - the frontier on that half through the fixed horizons on the other half's "
+    "envelope, at the method's cost on that half); the envelope's own maximum over noisy points no longer sets "
+    "the bar, so a fixed horizon on the true frontier reads ~0 instead of < 0. Its calibration: the fixed "
+    "horizons' own gaps (``calibration``), which should be ~0 on the frontier and < 0 off it."
+)
 _AXIS_SUFFIX = {"calls": "", "nfe": "_nfe", "calls_per_100_steps": "_per_100_steps"}
 """Row field suffix of each cost axis: ``frontier_gap`` (calls, the headline), ``frontier_gap_nfe``, ..."""
 
@@ -77,6 +85,9 @@ def _frontier_fields(case: Mapping[str, Any] | None, method: str) -> dict[str, A
             fields["frontier_success_at_cost"] = f["success_at_cost"] if f else None
             fields["frontier_position"] = f["position"] if f else None
             fields["frontier_extrapolated"] = (f["position"] == "below") if f and f["position"] else None
+    xfit = entry.get("xfit") if entry else None
+    fields["frontier_gap_xfit"] = xfit["gap"] if xfit else None
+    fields["frontier_gap_xfit_ci95"] = xfit["ci95"] if xfit else None
     null = entry["null"] if entry else None
     fields.update({"null_gap": null["gap"] if null else None, "null_gap_ci95": null["ci95"] if null else None,
                    "null_success_at_n_exec": null["success_at_n_exec"] if null else None,
@@ -186,6 +197,20 @@ def _paired_rows(run: Run) -> list[dict[str, Any]]:
     return rows
 
 
+def calibration_rows(pooled: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The measuring stick's calibration: per fixed horizon, its own envelope gap (biased below 0 by the
+    maximum over noisy points) and cross-fitted gap, pooled over the cases it ran in (from :func:`pool_cases`)."""
+    rows = []
+    for p in pooled:
+        if kind_role(p["kind"]) != FIXED:
+            continue
+        env, xfit = p["frontier"][HEADLINE_AXIS], p.get("xfit")
+        rows.append({"method": p["method"], "cases": p["cases"],
+                     "envelope_gap": env["gap"] if env else None, "envelope_gap_ci95": env["ci95"] if env else None,
+                     "xfit_gap": xfit["gap"] if xfit else None, "xfit_gap_ci95": xfit["ci95"] if xfit else None})
+    return rows
+
+
 def frontier_cases(run: Run, *, resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAULT_BOOTSTRAP_SEED,
                    baseline: str = DEFAULT_BASELINE) -> list[dict[str, Any]]:
     """:func:`~dvac.bench.analysis.frontier.case_frontier` of every case (task, condition, training seed) of
@@ -244,7 +269,9 @@ def summarize(run: Run, *, resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAU
         "cases": [{**{k: v for k, v in c.items() if k not in ("boot", "methods")},
                    "null_model": len(c["curves"]["null"]["random_points"]) >= 2} for c in cases],
         "pooled": pool_cases(cases),
+        "xfit_method": XFIT_METHOD, "splits": DEFAULT_SPLITS,
     }
+    frontier["calibration"] = calibration_rows(frontier["pooled"])
     return {
         "rows": rows,
         "train_seeds": run.train_seeds,

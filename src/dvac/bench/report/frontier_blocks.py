@@ -35,10 +35,12 @@ def _note(row: Mapping[str, Any]) -> str:
 def _case_table(rows: Sequence[Mapping[str, Any]]) -> Block:
     return table(
         ["method", "kind", "success [95 % CI]", "calls / episode", "NFE / episode", "calls / 100 steps", "N_exec mean",
-         "frontier gap [95 % CI]", "gap on NFE", "gap on calls / 100 steps", "null gap [95 % CI]", "note"],
+         "frontier gap [95 % CI]", "cross-fitted gap [95 % CI]", "gap on NFE", "gap on calls / 100 steps", "null gap [95 % CI]", "note"],
         [(r["method"], r["kind"], f"{fmt(r['success_rate'])} [{fmt(r['success_ci95'][0])}, {fmt(r['success_ci95'][1])}]",
           fmt(r["replans_mean"], 1), fmt(r["nfe_mean"], 0), fmt(r["calls_per_100_steps"], 1), fmt(r["exec_len_mean"]),
-          fmt_gap(r["frontier_gap"], r["frontier_gap_ci95"]), fmt_gap(r["frontier_gap_nfe"], r["frontier_gap_nfe_ci95"]),
+          fmt_gap(r["frontier_gap"], r["frontier_gap_ci95"]),
+          fmt_gap(r.get("frontier_gap_xfit"), r.get("frontier_gap_xfit_ci95")),
+          fmt_gap(r["frontier_gap_nfe"], r["frontier_gap_nfe_ci95"]),
           fmt_gap(r["frontier_gap_per_100_steps"], r["frontier_gap_per_100_steps_ci95"]),
           fmt_gap(r["null_gap"], r["null_gap_ci95"]), _note(r))
          for r in sorted(rows, key=_gap_key)])
@@ -54,7 +56,10 @@ def frontier_blocks(summary: Mapping[str, Any], figures: Sequence[tuple[Path, st
                                f"{AXIS_LABELS['nfe']} (multi-sample and oracle methods pay their real cost there) "
                                f"and on {AXIS_LABELS['calls_per_100_steps']} (calls per episode reward finishing "
                                "early: a failure runs to the step limit) are shown beside it. A fixed method's "
-                               "gap is <= 0 by construction (0 on the envelope).")]
+                               "gap is <= 0 by construction (0 on the envelope), and that maximum over noisy points sets the "
+                               "bar above the true curve, so it reads every method low. The cross-fitted gap "
+                               "does not: " + frontier.get("xfit_method", "") + " The calibration table after the "
+                               "cases shows the fixed horizons' own gaps on both sticks.")]
     by_name = {path.name: (path, caption) for path, caption in figures}
     for case in frontier["cases"]:
         rows = [r for r in summary["rows"] if case_key(r) == case_key(case)]
@@ -77,11 +82,22 @@ def frontier_blocks(summary: Mapping[str, Any], figures: Sequence[tuple[Path, st
         def cell(entry: Mapping[str, Any] | None) -> str:
             return "–" if entry is None else fmt_gap(entry["gap"], entry["ci95"]) + f" ({entry['cases']} cases)"
 
-        blocks.append(table(["method", "kind", "cases", "frontier gap [95 % CI]", "gap on NFE",
-                             "gap on calls / 100 steps", "null gap [95 % CI]"],
-                            [(p["method"], p["kind"], p["cases"], cell(p["frontier"]["calls"]), cell(p["frontier"]["nfe"]),
+        blocks.append(table(["method", "kind", "cases", "frontier gap [95 % CI]", "cross-fitted gap [95 % CI]",
+                             "gap on NFE", "gap on calls / 100 steps", "null gap [95 % CI]"],
+                            [(p["method"], p["kind"], p["cases"], cell(p["frontier"]["calls"]), cell(p.get("xfit")),
+                              cell(p["frontier"]["nfe"]),
                               cell(p["frontier"]["calls_per_100_steps"]), cell(p["null"]))
                              for p in sorted(pooled, key=lambda p: -(p["frontier"]["calls"] or {"gap": -9.0})["gap"])]))
+    calibration = frontier.get("calibration") or []
+    if calibration:
+        blocks.append(Block("h3", text="Calibration of the measuring stick: the fixed horizons' own gaps"))
+        blocks.append(Block("p", text="A fixed horizon on the true frontier has a true gap of 0. The envelope reads "
+                                      "it <= 0 (its own noise sets the bar); the cross-fitted gap should read it ~0, "
+                                      "and < 0 only for a horizon truly off the frontier. Pooled over the cases each "
+                                      "ran in (each case weighted equally)."))
+        blocks.append(table(["fixed horizon", "cases", "envelope gap [95 % CI]", "cross-fitted gap [95 % CI]"],
+                            [(c["method"], c["cases"], fmt_gap(c["envelope_gap"], c["envelope_gap_ci95"]),
+                              fmt_gap(c["xfit_gap"], c["xfit_gap_ci95"])) for c in calibration]))
     return blocks
 
 
