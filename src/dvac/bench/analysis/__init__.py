@@ -72,6 +72,7 @@ from dvac.bench.analysis.run import (
     select_episodes,
     unique,
 )
+from dvac.bench.analysis.signal_map import signal_map
 from dvac.bench.analysis.summary import (
     DEFAULT_LATENCY_S,
     frontier_cases,
@@ -79,6 +80,7 @@ from dvac.bench.analysis.summary import (
     summarize,
     task_time_s,
 )
+from dvac.bench.decisions import LABEL_KIND, load_decisions
 from dvac.records import atomic_write_json, to_jsonable
 from dvac.rundir import ANALYSIS_FILE, FORMAT_VERSION
 
@@ -139,7 +141,8 @@ def analyze(
     Returns:
         The analysis dict (also the file's content): ``sweep``, ``episode_vtotal_correlation``,
         ``vtotal_by_phase``, ``future_aligned``, ``latency``, ``phase_labels``, ``online_consistency``,
-        plus which episodes were used and what is missing.
+        plus which episodes were used and what is missing; ``signal_map``
+        (:func:`~dvac.bench.analysis.signal_map.signal_map`) when the run has ``oracle-label`` episodes.
     """
     run = run_dir if isinstance(run_dir, Run) else load_run(run_dir)
     episodes = select_episodes(run, methods)
@@ -160,6 +163,8 @@ def analyze(
         "missing": [dict(m) for m in run.missing],
         "notes": list(run.notes),
     }
+    if any(ep.kind == LABEL_KIND for ep in run.all_episodes):  # oracle-labelled decisions: the signal map
+        data["signal_map"] = signal_map(load_decisions(run.run_dir))
     if write:
         atomic_write_json(run.run_dir / ANALYSIS_FILE, data)
     return to_jsonable(data)

@@ -1,0 +1,223 @@
+"""Oracle-labelled decisions: run ``oracle-label`` on training layouts and read its decisions back as arrays.
+
+The labelling layouts are drawn from :data:`LABEL_SEED_BASE` on: below the evaluation seeds
+(:data:`dvac.bench.envs.EVAL_SEED_BASE`, 1,000,000 and up), so a gate fitted on them never saw an evaluation
+layout, and far above the demonstrations' seeds (0 and up), so they are not the layouts the policy was
+trained on either. Episodes are written by :func:`dvac.bench.evaluate.run_unit` like every unit's (atomic
+appends through :mod:`dvac.records`, fingerprinted, resumable); :func:`load_decisions` reads the
+``oracle-label`` units of a run directory into one :class:`Decisions` table.
+
+Outcome of a candidate (the oracle's own order, :func:`dvac.execution.oracle.best_candidate`): success in the
+look-ahead first (earlier is better), else the MetaWorld reward at its last step. A decision's *short* arm is
+the best candidate with N <= ``short``, its *long* arm the best with N >= ``long``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dvac._validate import require_float, require_int
+from dvac.records import canonical_json, read_jsonl
+from dvac.rundir import episodes_path
+
+__all__ = ["LABEL_SEED_BASE", "LABEL_KIND", "labelling_seeds", "Decisions", "load_decisions", "outcome_score",
+           "arms", "label_units", "run_labelling"]
+
+LABEL_SEED_BASE = 500_000
+"""First labelling layout seed (training range: below the evaluation seeds, above the demonstrations')."""
+LABEL_KIND = "oracle-label"
+"""``strategy.kind`` of the labelling oracle's episodes."""
+_SUCCESS_SCORE = 1e6
+"""A success outscores any reward (MetaWorld's are 0..10); an earlier success outscores a later one."""
+
+
+def labelling_seeds(num_episodes: int, offset: int = 0) -> list[int]:
+    """Layout seeds for labelling: ``LABEL_SEED_BASE + offset + i`` for ``i < num_episodes`` (all below the
+    evaluation seeds; ValueError when they would reach them)."""
+    from .envs import EVAL_SEED_BASE
+
+    num_episodes = require_int("num_episodes", num_episodes, low=0)
+    offset = require_int("offset", offset, low=0)
+    if LABEL_SEED_BASE + offset + num_episodes > EVAL_SEED_BASE:
+        raise ValueError(f"labelling seeds must stay below the evaluation seeds ({EVAL_SEED_BASE}), got "
+                         f"num_episodes={num_episodes}, offset={offset}")
+    return [LABEL_SEED_BASE + offset + i for i in range(num_episodes)]
+
+
+@dataclass(frozen=True, eq=False)
+class Decisions:
+    """D oracle-labelled decisions (K candidates, F features), one row per decision."""
+
+    task: np.ndarray
+    """str (D,) the decision's task."""
+    condition: np.ndarray
+    """str (D,)."""
+    train_seed: np.ndarray
+    """int64 (D,) training seed of the policy."""
+    seed: np.ndarray
+    """int64 (D,) layout seed of the decision's episode (the bootstrap resamples episodes by it)."""
+    step: np.ndarray
+    """int64 (D,) control step of the decision."""
+    n_exec: np.ndarray
+    """int64 (D,) the oracle's committed N."""
+    candidates: np.ndarray
+    """int64 (K,) the candidate N (every decision of a table shares them)."""
+    success_step: np.ndarray
+    """float64 (D, K): look-ahead step of the first success per candidate, nan where it did not succeed."""
+    reward: np.ndarray
+    """float64 (D, K): reward at the look-ahead's last step per candidate."""
+    features: np.ndarray
+    """float64 (D, F) in ``feature_names`` order."""
+    feature_names: tuple[str, ...]
+    fingerprint_sha256: str
+    """SHA-256 of the sorted distinct episode fingerprints that produced the table (its provenance)."""
+
+    def __len__(self) -> int:
+        return int(self.step.size)
+
+    def episode_ids(self) -> np.ndarray:
+        """int64 (D,): one id per (task, condition, train seed, layout seed) episode, for resampling."""
+        keys = [f"{t}|{c}|{s}|{e}" for t, c, s, e in zip(self.task, self.condition, self.train_seed, self.seed,
+                                                          strict=True)]
+        _, ids = np.unique(np.asarray(keys), return_inverse=True)
+        return ids.astype(np.int64).reshape(-1)
+
+    def subset(self, rows: np.ndarray) -> Decisions:
+        """The decisions ``rows`` (bool (D,) or indices)."""
+        r = np.asarray(rows)
+        pick = {name: getattr(self, name)[r] for name in ("task", "condition", "train_seed", "seed", "step", "n_exec",
+                                                           "success_step", "reward", "features")}
+        return Decisions(candidates=self.candidates, feature_names=self.feature_names,
+                         fingerprint_sha256=self.fingerprint_sha256, **pick)
+
+
+def outcome_score(success_step: np.ndarray, reward: np.ndarray) -> np.ndarray:
+    """(D, K) scalar in the oracle's order: ``1e6 - step`` for a success, else the final reward."""
+    s = np.asarray(success_step, dtype=np.float64)
+    return np.where(np.isfinite(s), _SUCCESS_SCORE - np.nan_to_num(s), np.asarray(reward, dtype=np.float64))
+
+
+def arms(decisions: Decisions, *, short: int = 4, long: int = 8, reward_margin: float = 0.5
+         ) -> dict[str, np.ndarray]:
+    """Per decision, whether N matters and which arm wins.
+
+    Returns bool (D,) arrays: ``changes`` (some two candidates' outcomes differ at all: success, its step or
+    the reward), ``differs`` (the best short and best long arm differ by a success, a success step, or a
+    reward gap > ``reward_margin`` when neither succeeds), ``short_better`` (``differs`` and the short arm
+    wins).
+    """
+    short = require_int("short", short, low=1)
+    long = require_int("long", long, low=short + 1)
+    reward_margin = require_float("reward_margin", reward_margin, low=0.0)
+    c = decisions.candidates
+    if not (c <= short).any() or not (c >= long).any():
+        raise ValueError(f"candidates {c.tolist()} need some N <= short={short} and some N >= long={long}")
+    score = outcome_score(decisions.success_step, decisions.reward)
+    best_short, best_long = score[:, c <= short].max(axis=1), score[:, c >= long].max(axis=1)
+    success_short, success_long = best_short >= _SUCCESS_SCORE / 2, best_long >= _SUCCESS_SCORE / 2
+    gap = best_short - best_long
+    differs = (success_short != success_long) | ((success_short & success_long) & (gap != 0)) | (
+        ~success_short & ~success_long & (np.abs(gap) > reward_margin))
+    changes = (score != score[:, :1]).any(axis=1)
+    return {"changes": changes, "differs": differs, "short_better": differs & (gap > 0)}
+
+
+def _fingerprint_sha256(fingerprints: Sequence[Any]) -> str:
+    distinct = sorted({json.dumps(canonical_json(f), sort_keys=True) for f in fingerprints})
+    return hashlib.sha256("\n".join(distinct).encode()).hexdigest()
+
+
+def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
+    """Every ``oracle-label`` decision of a run directory (all tasks, conditions and training seeds).
+
+    Raises ValueError when the run has no such episode, or its episodes disagree on the candidates or the
+    feature names (one table, one schema)."""
+    from .analysis.run import load_run
+
+    run = load_run(run_dir)
+    cols: dict[str, list[Any]] = {k: [] for k in ("task", "condition", "train_seed", "seed", "step", "n_exec",
+                                                  "success_step", "reward", "features")}
+    candidates: list[int] | None = None
+    names: list[str] | None = None
+    fingerprints = []
+    for key in run.units:
+        for record in read_jsonl(episodes_path(run.run_dir, key)):
+            strategy = record.get("strategy", {})
+            if strategy.get("kind") != LABEL_KIND:
+                break
+            where = f"{episodes_path(run.run_dir, key)} seed {record.get('seed')}"
+            if candidates is None:
+                candidates, names = list(strategy["candidates"]), list(strategy["features"])
+            elif list(strategy["candidates"]) != candidates or list(strategy["features"]) != names:
+                raise ValueError(f"{where}: candidates {strategy['candidates']} / features differ from the run's "
+                                 f"first oracle-label unit ({candidates}): one table needs one schema")
+            fingerprints.append(record.get("fingerprint"))
+            for entry in record["trace"]:
+                if "features" not in entry or "lookahead_reward" not in entry:
+                    raise ValueError(f"{where}: trace entry at step {entry.get('step')} lacks features or outcomes")
+                cols["task"].append(key.task)
+                cols["condition"].append(key.condition)
+                cols["train_seed"].append(key.train_seed)
+                cols["seed"].append(int(record["seed"]))
+                cols["step"].append(int(entry["step"]))
+                cols["n_exec"].append(int(entry["n_exec"]))
+                cols["success_step"].append([np.nan if s is None else float(s) for s in entry["lookahead_success_step"]])
+                cols["reward"].append([float(r) for r in entry["lookahead_reward"]])
+                cols["features"].append([float(x) for x in entry["features"]])
+    if candidates is None or names is None:
+        raise ValueError(f"the run at {str(run.run_dir)!r} has no {LABEL_KIND} episodes: run "
+                         f"dvac.bench.decisions.label_units (oracle-label on training layouts) first")
+    k, f = len(candidates), len(names)
+    return Decisions(
+        task=np.asarray(cols["task"], dtype=str), condition=np.asarray(cols["condition"], dtype=str),
+        train_seed=np.asarray(cols["train_seed"], dtype=np.int64), seed=np.asarray(cols["seed"], dtype=np.int64),
+        step=np.asarray(cols["step"], dtype=np.int64), n_exec=np.asarray(cols["n_exec"], dtype=np.int64),
+        candidates=np.asarray(candidates, dtype=np.int64),
+        success_step=np.asarray(cols["success_step"], dtype=np.float64).reshape(-1, k),
+        reward=np.asarray(cols["reward"], dtype=np.float64).reshape(-1, k),
+        features=np.asarray(cols["features"], dtype=np.float64).reshape(-1, f), feature_names=tuple(names),
+        fingerprint_sha256=_fingerprint_sha256(fingerprints))
+
+
+def label_units(run_dir: str | os.PathLike[str], checkpoint: str | os.PathLike[str], tasks: Sequence[str], *,
+                condition: str = "clean", episodes: int = 20, seed_offset: int = 0, method: str = "oracle-label",
+                env: dict[str, Any] | None = None, eval_config: dict[str, Any] | None = None,
+                train_seed: int = 0) -> list[Any]:
+    """The labelling work units (one per task): ``method`` (an ``oracle-label`` name) on
+    :func:`labelling_seeds`; run each with :func:`dvac.bench.evaluate.run_unit` (resumable)."""
+    from dvac.execution import parse_method
+
+    from .evaluate import WorkUnit
+
+    spec = parse_method(method)
+    if spec.kind != LABEL_KIND:
+        raise ValueError(f"method must be an {LABEL_KIND} method (e.g. oracle-label-k10), got method={method!r}")
+    seeds = tuple(labelling_seeds(episodes, seed_offset))
+    return [WorkUnit(run_dir=str(run_dir), checkpoint=str(checkpoint), task=task, condition=condition,
+                     method=spec.name, seeds=seeds, env=dict(env or {}), eval=dict(eval_config or {}),
+                     train_seed=train_seed) for task in tasks]
+
+
+def run_labelling(units: Sequence[Any]) -> list[Any]:
+    """Plan (``run.json``, kind ``eval``, preset ``oracle-label``) and run the labelling units of one run
+    directory, each with :func:`dvac.bench.evaluate.run_unit` (resumable: a second call runs what is left)."""
+    from dvac.rundir import PlannedUnit, lock_run_dir, write_plan
+
+    from .evaluate import run_unit
+    from .pipeline import run_versions
+
+    if not units or len({u.run_dir for u in units}) != 1:
+        raise ValueError(f"units must be non-empty and share one run_dir, got {sorted({u.run_dir for u in units})}")
+    run_dir = units[0].run_dir
+    with lock_run_dir(run_dir):
+        write_plan(run_dir, kind="eval", preset=LABEL_KIND, config={"units": [u.to_dict() for u in units]},
+                   versions=run_versions(), units=[PlannedUnit(u.unit_key, tuple(u.seeds)) for u in units],
+                   control_period_s=0.0125, status="running")
+        return [run_unit(unit) for unit in units]

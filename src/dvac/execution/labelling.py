@@ -1,0 +1,120 @@
+"""The oracle-labelled decisions: the hindsight oracle, recording at every decision what a deployed rule sees.
+
+``oracle-label[-h<horizon>][-c<continuation>][-k<first K seeds>]`` (:class:`LabellingOracle`) decides exactly
+as ``oracle-hindsight`` with the same settings (it is the same executor; it only records more). Per decision
+its trace entry carries every candidate's look-ahead outcome (``lookahead_success_step``,
+``lookahead_reward``, the oracle's own signals) and ``features``: the zero-extra-NFE features of the committed
+chunk (:data:`dvac.execution.features.FEATURE_NAMES`, computed by the same
+:class:`~dvac.execution.features.FeatureTracker` the learned gate deploys with). An ``observer`` callable, if
+given, receives each decision as a dict as well (env id, step, candidates, outcomes, features): a hook that
+needs no change to the oracle's look-ahead.
+
+Run it on training layouts (``dvac.bench.decisions.labelling_seeds``, disjoint from the evaluation seeds):
+its episodes are written, resumed and fingerprinted like every other unit's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from .._array import to_numpy
+from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, Plan
+from .context import ORACLE, BuildContext, Needs
+from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker
+from .oracle import HindsightConfig, HindsightFamily, HindsightOracle
+
+__all__ = ["LabellingOracle", "LabellingFamily", "previous_remainders"]
+
+
+def previous_remainders(executor: ChunkExecutor, env_ids: np.ndarray) -> list[np.ndarray]:
+    """Per row, the unexecuted rest of the episode's previous plan, (r, A) ((0, A) before the episode's first
+    adopted chunk: the queue then holds a stale or empty buffer, not a plan). Read it in ``_plan``, before the
+    new chunk is adopted."""
+    out = []
+    for env in np.asarray(env_ids, dtype=np.int64):
+        rest = executor._unexecuted(int(env))
+        out.append(rest if executor.chunk_step[env] >= 0 else rest[:0])
+    return out
+
+
+class LabellingOracle(HindsightOracle):
+    """:class:`~dvac.execution.oracle.HindsightOracle` that also records the decision's features.
+
+    Args (beyond the oracle's): features: how they read a chunk. observer: called once per decision with
+    ``{"env_id", "episode", "step", "candidates", "success_step", "reward", "n_exec", "features"}``.
+    """
+
+    def __init__(self, policy: ChunkPolicy, config: HindsightConfig, *, features: FeatureConfig | None = None,
+                 observer: Callable[[dict[str, Any]], None] | None = None, **kwargs: Any) -> None:
+        super().__init__(policy, config, **kwargs)
+        self.tracker = FeatureTracker(self.num_envs, features or FeatureConfig())
+        self.observer = observer
+
+    def _plan(self, output: ChunkOutput, variance: Any, env_ids: np.ndarray) -> Plan:
+        if variance is None:
+            raise ValueError("oracle-label needs the policy's denoising variance (ChunkOutput.variance or "
+                             "estimates): its features read the V(k) profile")
+        remainders = previous_remainders(self, env_ids)
+        plan = super()._plan(output, variance, env_ids)
+        features = self.tracker.features(np.asarray(to_numpy(output.actions)), np.asarray(to_numpy(variance)),
+                                         env_ids, remainders, self.steps[env_ids])
+        self.tracker.commit(env_ids, plan.n_exec)
+        signals = dict(plan.signals or {})
+        signals["features"] = [row.tolist() for row in features]
+        if self.observer is not None:
+            for j, env in enumerate(env_ids):
+                self.observer({"env_id": int(env), "episode": int(self.episode[env]), "step": int(self.steps[env]),
+                               "candidates": list(self.config.candidates),
+                               "success_step": signals["lookahead_success_step"][j],
+                               "reward": signals["lookahead_reward"][j], "n_exec": int(plan.n_exec[j]),
+                               "features": dict(zip(FEATURE_NAMES, features[j].tolist(), strict=True))})
+        return dataclasses.replace(plan, signals=signals)
+
+    def _reset_strategy(self, env_ids: np.ndarray) -> None:
+        super()._reset_strategy(env_ids)
+        self.tracker.reset(env_ids)
+
+    def __repr__(self) -> str:
+        return f"LabellingOracle({self.config}, num_envs={self.num_envs})"
+
+
+class LabellingFamily:
+    """``oracle-label[-h<horizon>][-c<continuation>][-k<first K seeds>]``: oracle-hindsight plus features."""
+
+    kind = "oracle-label"
+    role = ORACLE
+    examples = ("oracle-label", "oracle-label-k10")
+    syntax = "'oracle-label' with oracle-hindsight's options (e.g. oracle-label-k10): its decisions plus their features"
+    _pattern = re.compile(r"^oracle-label(?P<rest>(?:-h\d+)?(?:-c\d+)?(?:-k\d+)?)$")
+    _hindsight = HindsightFamily()
+
+    def parse(self, name: str) -> HindsightConfig | None:
+        m = self._pattern.match(name)
+        return None if not m else self._hindsight.parse("oracle-hindsight" + m["rest"])
+
+    def name(self, config: HindsightConfig) -> str:
+        return "oracle-label" + self._hindsight.name(config)[len("oracle-hindsight"):]
+
+    def strategy(self, config: HindsightConfig, chunk_size: int) -> dict[str, Any]:
+        return {**self._hindsight.strategy(config, chunk_size), "kind": self.kind, "features": list(FEATURE_NAMES),
+                "feature_config": FeatureConfig().to_dict()}
+
+    def check(self, config: HindsightConfig, chunk_size: int) -> None:
+        self._hindsight.check(config, chunk_size)
+
+    def needs(self, config: HindsightConfig) -> Needs:
+        return self._hindsight.needs(config)
+
+    def build(self, config: HindsightConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        sim = context.simulator
+        if sim is None:
+            raise ValueError(f"method {self.name(config)!r} needs BuildContext.simulator (snapshots and look-ahead "
+                             "rollouts; the benchmark's run_unit supplies it), got none")
+        return LabellingOracle(policy, config, state_of=sim.state_of, make_env=sim.make_env, noise_for=sim.noise_for,
+                               lookahead_policy=sim.lookahead_policy, task_index=sim.task_index,
+                               num_envs=context.num_envs, record=context.record)
