@@ -7,15 +7,8 @@ import numpy as np
 import pytest
 
 from dvac.bench.analysis.signal_map import DVAC_SCORE, signal_map, weighted_auc
-from dvac.bench.decisions import (
-    LABEL_SEED_BASE,
-    Decisions,
-    arms,
-    label_units,
-    labelling_seeds,
-    load_decisions,
-    run_labelling,
-)
+from dvac.bench.decisions import LABEL_SEED_BASE, Decisions, arms, labelling_seeds, load_decisions
+from dvac.bench.labelling import label_units, run_labelling
 from dvac.execution.features import FEATURE_NAMES
 
 NAN = np.nan

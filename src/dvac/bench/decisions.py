@@ -4,7 +4,8 @@ The labelling layouts are drawn from :data:`LABEL_SEED_BASE` on: below the evalu
 (:data:`dvac.bench.envs.EVAL_SEED_BASE`, 1,000,000 and up), so a gate fitted on them never saw an evaluation
 layout, and far above the demonstrations' seeds (0 and up), so they are not the layouts the policy was
 trained on either. Episodes are written by :func:`dvac.bench.evaluate.run_unit` like every unit's (atomic
-appends through :mod:`dvac.records`, fingerprinted, resumable); :func:`load_decisions` reads the
+appends through :mod:`dvac.records`, fingerprinted, resumable; :mod:`dvac.bench.labelling` plans and runs
+them); :func:`load_decisions` reads the
 ``oracle-label`` units of a run directory into one :class:`Decisions` table.
 
 Outcome of a candidate (the oracle's own order, :func:`dvac.execution.oracle.best_candidate`): success in the
@@ -28,7 +29,7 @@ from dvac.records import canonical_json, read_jsonl
 from dvac.rundir import episodes_path
 
 __all__ = ["LABEL_SEED_BASE", "LABEL_KIND", "labelling_seeds", "Decisions", "load_decisions", "outcome_score",
-           "arms", "label_units", "run_labelling"]
+           "arms"]
 
 LABEL_SEED_BASE = 500_000
 """First labelling layout seed (training range: below the evaluation seeds, above the demonstrations')."""
@@ -139,20 +140,20 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
 
     Raises ValueError when the run has no such episode, or its episodes disagree on the candidates or the
     feature names (one table, one schema)."""
-    from .analysis.run import load_run
+    from dvac.rundir import read_plan
 
-    run = load_run(run_dir)
+    plan = read_plan(run_dir)
     cols: dict[str, list[Any]] = {k: [] for k in ("task", "condition", "train_seed", "seed", "step", "n_exec",
                                                   "success_step", "reward", "features")}
     candidates: list[int] | None = None
     names: list[str] | None = None
     fingerprints = []
-    for key in run.units:
-        for record in read_jsonl(episodes_path(run.run_dir, key)):
+    for key in (unit.key for unit in plan.units):
+        for record in read_jsonl(episodes_path(run_dir, key)):
             strategy = record.get("strategy", {})
             if strategy.get("kind") != LABEL_KIND:
                 break
-            where = f"{episodes_path(run.run_dir, key)} seed {record.get('seed')}"
+            where = f"{episodes_path(run_dir, key)} seed {record.get('seed')}"
             if candidates is None:
                 candidates, names = list(strategy["candidates"]), list(strategy["features"])
             elif list(strategy["candidates"]) != candidates or list(strategy["features"]) != names:
@@ -172,8 +173,8 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
                 cols["reward"].append([float(r) for r in entry["lookahead_reward"]])
                 cols["features"].append([float(x) for x in entry["features"]])
     if candidates is None or names is None:
-        raise ValueError(f"the run at {str(run.run_dir)!r} has no {LABEL_KIND} episodes: run "
-                         f"dvac.bench.decisions.label_units (oracle-label on training layouts) first")
+        raise ValueError(f"the run at {str(run_dir)!r} has no {LABEL_KIND} episodes: run "
+                         f"dvac.bench.labelling.run_labelling (oracle-label on training layouts) first")
     k, f = len(candidates), len(names)
     return Decisions(
         task=np.asarray(cols["task"], dtype=str), condition=np.asarray(cols["condition"], dtype=str),
@@ -184,40 +185,3 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
         reward=np.asarray(cols["reward"], dtype=np.float64).reshape(-1, k),
         features=np.asarray(cols["features"], dtype=np.float64).reshape(-1, f), feature_names=tuple(names),
         fingerprint_sha256=_fingerprint_sha256(fingerprints))
-
-
-def label_units(run_dir: str | os.PathLike[str], checkpoint: str | os.PathLike[str], tasks: Sequence[str], *,
-                condition: str = "clean", episodes: int = 20, seed_offset: int = 0, method: str = "oracle-label",
-                env: dict[str, Any] | None = None, eval_config: dict[str, Any] | None = None,
-                train_seed: int = 0) -> list[Any]:
-    """The labelling work units (one per task): ``method`` (an ``oracle-label`` name) on
-    :func:`labelling_seeds`; run each with :func:`dvac.bench.evaluate.run_unit` (resumable)."""
-    from dvac.execution import parse_method
-
-    from .evaluate import WorkUnit
-
-    spec = parse_method(method)
-    if spec.kind != LABEL_KIND:
-        raise ValueError(f"method must be an {LABEL_KIND} method (e.g. oracle-label-k10), got method={method!r}")
-    seeds = tuple(labelling_seeds(episodes, seed_offset))
-    return [WorkUnit(run_dir=str(run_dir), checkpoint=str(checkpoint), task=task, condition=condition,
-                     method=spec.name, seeds=seeds, env=dict(env or {}), eval=dict(eval_config or {}),
-                     train_seed=train_seed) for task in tasks]
-
-
-def run_labelling(units: Sequence[Any]) -> list[Any]:
-    """Plan (``run.json``, kind ``eval``, preset ``oracle-label``) and run the labelling units of one run
-    directory, each with :func:`dvac.bench.evaluate.run_unit` (resumable: a second call runs what is left)."""
-    from dvac.rundir import PlannedUnit, lock_run_dir, write_plan
-
-    from .evaluate import run_unit
-    from .pipeline import run_versions
-
-    if not units or len({u.run_dir for u in units}) != 1:
-        raise ValueError(f"units must be non-empty and share one run_dir, got {sorted({u.run_dir for u in units})}")
-    run_dir = units[0].run_dir
-    with lock_run_dir(run_dir):
-        write_plan(run_dir, kind="eval", preset=LABEL_KIND, config={"units": [u.to_dict() for u in units]},
-                   versions=run_versions(), units=[PlannedUnit(u.unit_key, tuple(u.seeds)) for u in units],
-                   control_period_s=0.0125, status="running")
-        return [run_unit(unit) for unit in units]
