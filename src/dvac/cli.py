@@ -1,4 +1,4 @@
-"""The ``dvac`` command line: collect, train, eval, bench, analyze, calibrate, report.
+"""The ``dvac`` command line: collect, train, eval, bench, analyze, calibrate, report, fit-gate.
 
 Every subcommand is a thin layer over a Python function of :mod:`dvac.bench`; ``dvac SUBCOMMAND --help``
 documents every flag and its default. Bad input exits with a message that names the parameter and the
@@ -216,6 +216,26 @@ class Calibrate:
 
 
 @dataclass(frozen=True)
+class FitGate:
+    """Fit the learned replanning gate on a labelling run's oracle-labelled decisions; write it as a JSON artifact."""
+
+    run_dir: _positional(Path)
+    """A run directory with oracle-label episodes (dvac.bench.labelling.run_labelling)."""
+    out: Path
+    """Directory for gate.json (and gate-without-<task>.json with --leave-one-task-out)."""
+    leave_one_task_out: bool = False
+    """Also fit one gate per task on the other tasks' decisions only."""
+    short: int = 4
+    """The short arm: N executed when the gate fires; the label compares the best N <= short ..."""
+    long: int = 8
+    """... with the best N >= long, the N executed otherwise."""
+    reward_margin: float = 0.5
+    """A reward gap above this (when neither arm succeeds) makes the arms differ."""
+    c: float = 1.0
+    """Inverse L2 strength of the logistic regression (scikit-learn's C)."""
+
+
+@dataclass(frozen=True)
 class Report:
     """Write summary.json, report.md and a self-contained report.html with figures for a run."""
 
@@ -332,9 +352,18 @@ def _report(cmd: Report) -> None:
     print(f"[dvac] report: {paths.html} and {paths.markdown}")
 
 
+def _fit_gate(cmd: FitGate) -> None:
+    from .bench.gate_fit import write_gates
+
+    for path in write_gates(cmd.run_dir, cmd.out, leave_one_task_out=cmd.leave_one_task_out, short=cmd.short,
+                            long=cmd.long, reward_margin=cmd.reward_margin, c=cmd.c):
+        print(f"[dvac] gate: {path}")
+
+
 COMMANDS: dict[str, tuple[type, Any]] = {
     "collect": (Collect, _collect), "train": (Train, _train), "eval": (Eval, _eval), "bench": (Bench, _bench),
     "analyze": (Analyze, _analyze), "report": (Report, _report), "calibrate": (Calibrate, _calibrate),
+    "fit-gate": (FitGate, _fit_gate),
 }
 """Subcommand name -> (its arguments' dataclass, the function that runs it)."""
 

@@ -1,0 +1,243 @@
+"""The learned replanning gate: a fitted model maps a decision's zero-extra-NFE features to a short or long N.
+
+``gate-<sha8>-c<C>`` (:class:`GateExecutor`): at each query, the features of the new chunk
+(:mod:`dvac.execution.features`: its own V(k) profile and planned motion, the executor's own window, the
+previous plan's remainder, the step, the previous N_exec) go through a logistic model, p = P("a short N beats
+a long one"); the executor runs ``short_n`` actions when p > C, else ``long_n``. C is the cost knob: a higher
+C replans less often (C = 1 never takes the short arm, C = 0 almost always), so sweeping it draws the gate's
+own cost curve, as alpha does for DVAC.
+
+The gate sees only what a deployed policy has: its ``act`` gets observations, its ``_plan`` the policy's
+chunk output, and its state is the executor's own (no simulator handle, no look-ahead, no future). The
+fitted model is an *artifact* of plain numbers (:class:`GateModel`: feature names, scaling, coefficients,
+intercept, the two arms, the provenance of its fit; JSON, no pickle), so deploying it needs NumPy only. The
+artifact's SHA-256 names the method (its first 8 hex digits) and goes, whole, into every episode's strategy
+and so into its fingerprint. :func:`register_gate` registers a loaded artifact's family for the process;
+``dvac fit-gate`` (:mod:`dvac.bench.gate_fit`) writes the artifacts.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._array import to_numpy
+from .._validate import require_float, require_int
+from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord, Plan
+from .context import DEPLOYABLE, BuildContext, Needs
+from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker
+from .labelling import previous_remainders
+from .naming import NUMBER, format_number
+
+__all__ = ["GATE_FORMAT", "GateModel", "GateExecutor", "GateFamily", "register_gate", "artifact_sha256"]
+
+GATE_FORMAT = "dvac-gate/1"
+"""The artifact's ``format`` field (the loader refuses any other)."""
+
+
+def artifact_sha256(document: Mapping[str, Any]) -> str:
+    """Hex SHA-256 of an artifact document's canonical JSON (sorted keys, no whitespace)."""
+    text = json.dumps(document, sort_keys=True, separators=(",", ":"), allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class GateModel:
+    """A fitted gate: p = sigmoid(intercept + coef . (x - mean) / scale) over the named features."""
+
+    feature_names: tuple[str, ...]
+    """The features it reads, each one of :data:`~dvac.execution.features.FEATURE_NAMES` (F of them)."""
+    mean: np.ndarray
+    """float64 (F,) feature centring."""
+    scale: np.ndarray
+    """float64 (F,) feature scaling (> 0)."""
+    coef: np.ndarray
+    """float64 (F,) logistic coefficients on the scaled features."""
+    intercept: float
+    """Logistic intercept."""
+    short_n: int
+    """N executed when the gate fires (p > C)."""
+    long_n: int
+    """N executed otherwise (> short_n)."""
+    feature_config: FeatureConfig = field(default_factory=FeatureConfig)
+    """How the features read a chunk (the labelling run's)."""
+    provenance: Mapping[str, Any] = field(default_factory=dict)
+    """Training run fingerprint, decisions, tasks (left-out task), library and version, label definition."""
+
+    def __post_init__(self) -> None:
+        names = tuple(self.feature_names)
+        unknown = [n for n in names if n not in FEATURE_NAMES]
+        if not names or unknown or len(set(names)) != len(names):
+            raise ValueError(f"feature_names must be distinct names from {FEATURE_NAMES}, got {list(names)}")
+        object.__setattr__(self, "feature_names", names)
+        for name in ("mean", "scale", "coef"):
+            value = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
+            if value.shape != (len(names),) or not np.isfinite(value).all():
+                raise ValueError(f"{name} must be {len(names)} finite numbers (one per feature), got {value.tolist()}")
+            object.__setattr__(self, name, value)
+        if (self.scale <= 0).any():
+            raise ValueError(f"scale must be > 0, got scale={self.scale.tolist()}")
+        object.__setattr__(self, "intercept", require_float("intercept", self.intercept))
+        require_int("short_n", self.short_n, low=1)
+        require_int("long_n", self.long_n, low=self.short_n + 1)
+        if not isinstance(self.feature_config, FeatureConfig):
+            raise ValueError(f"feature_config must be a FeatureConfig, got {type(self.feature_config).__name__}")
+        object.__setattr__(self, "_columns", np.array([FEATURE_NAMES.index(n) for n in names]))
+
+    def probability(self, features: np.ndarray) -> np.ndarray:
+        """(b,) p for features (b, len(FEATURE_NAMES)) in :data:`FEATURE_NAMES` order."""
+        x = np.asarray(features, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != len(FEATURE_NAMES):
+            raise ValueError(f"features must be (b, {len(FEATURE_NAMES)}), got {x.shape}")
+        z = self.intercept + ((x[:, self._columns] - self.mean) / self.scale) @ self.coef
+        return 1.0 / (1.0 + np.exp(-np.clip(z, -500.0, 500.0)))
+
+    def to_document(self) -> dict[str, Any]:
+        """The artifact's JSON form (what :meth:`from_document` reads and :func:`artifact_sha256` hashes)."""
+        return {"format": GATE_FORMAT, "feature_names": list(self.feature_names), "mean": self.mean.tolist(),
+                "scale": self.scale.tolist(), "coef": self.coef.tolist(), "intercept": self.intercept,
+                "short_n": int(self.short_n), "long_n": int(self.long_n),
+                "feature_config": self.feature_config.to_dict(), "provenance": dict(self.provenance)}
+
+    @property
+    def sha256(self) -> str:
+        return artifact_sha256(self.to_document())
+
+    @classmethod
+    def from_document(cls, document: Mapping[str, Any], *, where: str = "gate artifact") -> GateModel:
+        if not isinstance(document, Mapping) or document.get("format") != GATE_FORMAT:
+            got = document.get("format") if isinstance(document, Mapping) else type(document).__name__
+            raise ValueError(f"{where}: format must be {GATE_FORMAT!r}, got {got!r}")
+        keys = ("feature_names", "mean", "scale", "coef", "intercept", "short_n", "long_n", "feature_config")
+        missing = [k for k in keys if k not in document]
+        if missing:
+            raise ValueError(f"{where}: lacks field(s) {missing}")
+        return cls(feature_names=tuple(document["feature_names"]), mean=document["mean"], scale=document["scale"],
+                   coef=document["coef"], intercept=document["intercept"], short_n=document["short_n"],
+                   long_n=document["long_n"], feature_config=FeatureConfig(**document["feature_config"]),
+                   provenance=dict(document.get("provenance") or {}))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> GateModel:
+        """Read an artifact written by ``dvac fit-gate`` (JSON; ValueError naming the file when it is not one)."""
+        path = Path(path)
+        try:
+            document = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as err:
+            raise ValueError(f"gate artifact {str(path)!r} cannot be read as JSON: {err}") from err
+        return cls.from_document(document, where=str(path))
+
+
+class GateExecutor(ChunkExecutor):
+    """Run ``short_n`` actions when the gate's p > cost, else ``long_n`` (see the module docstring)."""
+
+    counts_actions = True
+
+    def __init__(self, policy: ChunkPolicy, model: GateModel, cost: float, *, num_envs: int = 1, record: bool = False,
+                 on_decision: Callable[[DecisionRecord], None] | None = None) -> None:
+        if not isinstance(model, GateModel):
+            raise ValueError(f"model must be a GateModel, got {type(model).__name__}")
+        super().__init__(policy, num_envs=num_envs, record=record, on_decision=on_decision)
+        self.model = model
+        self.cost = require_float("cost", cost, low=0.0, high=1.0)
+        self.tracker = FeatureTracker(num_envs, model.feature_config)
+
+    def _check_latency(self, d: int, horizon: int | None) -> None:
+        if d:
+            raise ValueError(f"the gate was fitted on decisions without inference delay, got latency={d}")
+
+    def _plan(self, output: ChunkOutput, variance: Any, env_ids: np.ndarray) -> Plan:
+        if variance is None:
+            raise ValueError("the gate needs the policy's denoising variance (ChunkOutput.variance or estimates)")
+        actions = np.asarray(to_numpy(output.actions))
+        horizon = actions.shape[1]
+        if self.model.long_n > horizon:
+            raise ValueError(f"the gate's long_n={self.model.long_n} exceeds the chunk size H={horizon}")
+        features = self.tracker.features(actions, np.asarray(to_numpy(variance)), env_ids,
+                                         previous_remainders(self, env_ids), self.steps[env_ids])
+        p = self.model.probability(features)
+        n_exec = np.where(p > self.cost, self.model.short_n, self.model.long_n).astype(np.int64)
+        self.tracker.commit(env_ids, n_exec)
+        return Plan(n_exec=n_exec, signals={"gate_p": p.tolist()})
+
+    def _reset_strategy(self, env_ids: np.ndarray) -> None:
+        self.tracker.reset(env_ids)
+
+    def __repr__(self) -> str:
+        return f"GateExecutor(gate {self.model.sha256[:8]}, cost={self.cost}, num_envs={self.num_envs})"
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    """One gate method: the artifact (by its hash) and the cost knob."""
+
+    sha8: str
+    """The artifact's first 8 hex digits of SHA-256 (the family's own artifact)."""
+    cost: float
+    """C in [0, 1]: the short arm runs when p > C."""
+
+    def __post_init__(self) -> None:
+        require_float("cost", self.cost, low=0.0, high=1.0)
+
+
+class GateFamily:
+    """``gate-<sha8>-c<C>`` for one loaded artifact (register it with :func:`register_gate`)."""
+
+    kind = "gate"
+    role = DEPLOYABLE
+
+    def __init__(self, model: GateModel, path: str | os.PathLike[str] | None = None) -> None:
+        if not isinstance(model, GateModel):
+            raise ValueError(f"model must be a GateModel, got {type(model).__name__}")
+        self.model, self.path = model, None if path is None else str(path)
+        self.sha256 = model.sha256
+        self.sha8 = self.sha256[:8]
+        self.examples = (f"gate-{self.sha8}-c0.5",)
+        self.syntax = f"'gate-{self.sha8}-c<C>' (the registered gate artifact, cost knob C in [0, 1])"
+        self._pattern = re.compile(rf"^gate-([0-9a-f]{{8}})-c({NUMBER})$")
+
+    def parse(self, name: str) -> GateConfig | None:
+        m = self._pattern.match(name)
+        if not m:
+            return None
+        if m.group(1) != self.sha8:
+            raise ValueError(f"method {name!r} names gate artifact {m.group(1)}, but the registered one is {self.sha8}")
+        return GateConfig(sha8=m.group(1), cost=float(m.group(2)))
+
+    def name(self, config: GateConfig) -> str:
+        return f"gate-{config.sha8}-c{format_number(config.cost)}"
+
+    def strategy(self, config: GateConfig, chunk_size: int) -> dict[str, Any]:
+        """The whole artifact goes into the record (and so into the episode fingerprint), with its hash."""
+        return {"kind": self.kind, "cost": config.cost, "artifact_sha256": self.sha256,
+                "artifact": self.model.to_document()}
+
+    def check(self, config: GateConfig, chunk_size: int) -> None:
+        if self.model.long_n > chunk_size:
+            raise ValueError(f"method {self.name(config)!r} runs long_n={self.model.long_n} > the policy's chunk "
+                             f"size H={chunk_size}")
+
+    def needs(self, config: GateConfig) -> Needs:
+        """Nothing beyond the policy: no simulator, no extra samples."""
+        return Needs()
+
+    def build(self, config: GateConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
+        return GateExecutor(policy, self.model, config.cost, num_envs=context.num_envs, record=context.record)
+
+
+def register_gate(path: str | os.PathLike[str]) -> GateFamily:
+    """Load the artifact at ``path`` and register its ``gate-<sha8>-c<C>`` family for the process (one gate
+    family at a time: :func:`dvac.execution.unregister` ``("gate")`` first to switch)."""
+    from .registry import register
+
+    family = GateFamily(GateModel.load(path), path)
+    register(family)
+    return family
