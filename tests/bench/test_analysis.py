@@ -116,8 +116,8 @@ def test_summary_numbers_by_hand(tiny_run: Path) -> None:
                          "task_time_s_mean", "frontier_cost_axis", "frontier_gap", "frontier_gap_ci95",
                          "frontier_success_at_cost", "frontier_position", "frontier_extrapolated",
                          "frontier_gap_nfe", "frontier_gap_nfe_ci95", "frontier_gap_per_100_steps",
-                         "frontier_gap_per_100_steps_ci95", "null_gap", "null_gap_ci95", "null_success_at_n_exec",
-                         "null_extrapolated"}
+                         "frontier_gap_per_100_steps_ci95", "frontier_gap_xfit", "frontier_gap_xfit_ci95",
+                         "null_gap", "null_gap_ci95", "null_success_at_n_exec", "null_extrapolated"}
     assert (base["kind"], dv["kind"]) == ("fixed", "dvac")
     assert base["calls_per_100_steps"] == pytest.approx(100 * 6 / (10 + 16 + 9))
     # The frontier is fixed-8 alone (2/3 at 2 calls); DVAC's 2/3 at the same 2 calls sits on it.

@@ -8,7 +8,7 @@ import pytest
 import dvac
 from dvac.execution import BuildContext, Simulator, parse_method
 from dvac.execution.features import FEATURE_NAMES
-from dvac.execution.labelling import LabellingOracle
+from dvac.execution.labelling import LabellingOracle, labelling_registered
 from dvac.execution.oracle import HindsightConfig, HindsightOracle
 
 
@@ -91,13 +91,17 @@ def test_labelling_decides_exactly_as_the_hindsight_oracle_and_records_features(
 
 
 def test_labelling_family_names_and_needs():
-    spec = parse_method("oracle-label-k10")
-    assert spec.name == "oracle-label-k10" and spec.role == "oracle" and spec.needs.simulator
-    assert spec.needs.max_seeds == 10
-    strategy = spec.strategy(16)
-    assert strategy["kind"] == "oracle-label" and strategy["features"] == list(FEATURE_NAMES)
-    assert parse_method("oracle-label-h16-c2").config == parse_method("oracle-hindsight-h16-c2").config
-    with pytest.raises(ValueError, match="simulator"):
-        spec.family.build(spec.config, Plan2D(), BuildContext(num_envs=1))
-    sim = Simulator(state_of=lambda e: None, make_env=LineEnv, noise_for=lambda s, t: np.zeros((16, 2)))
-    assert isinstance(spec.family.build(spec.config, Plan2D(), BuildContext(num_envs=1, simulator=sim)), LabellingOracle)
+    with labelling_registered() as family, labelling_registered() as again:  # blocks nest
+        assert again is family
+        spec = parse_method("oracle-label-k10")
+        assert spec.name == "oracle-label-k10" and spec.role == "oracle" and spec.needs.simulator
+        assert spec.needs.max_seeds == 10
+        strategy = spec.strategy(16)
+        assert strategy["kind"] == "oracle-label" and strategy["features"] == list(FEATURE_NAMES)
+        assert parse_method("oracle-label-h16-c2").config == parse_method("oracle-hindsight-h16-c2").config
+        with pytest.raises(ValueError, match="simulator"):
+            family.build(spec.config, Plan2D(), BuildContext(num_envs=1))
+        sim = Simulator(state_of=lambda e: None, make_env=LineEnv, noise_for=lambda s, t: np.zeros((16, 2)))
+        assert isinstance(family.build(spec.config, Plan2D(), BuildContext(num_envs=1, simulator=sim)), LabellingOracle)
+    with pytest.raises(ValueError, match="unknown method"):  # outside the block: the built-in families only
+        parse_method("oracle-label")

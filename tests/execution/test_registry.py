@@ -98,7 +98,7 @@ def test_the_variant_family_leaves_the_papers_rule_to_the_dvac_family():
 def test_every_built_in_family_has_a_role_and_examples_owned_by_it_alone():
     expected = {"fixed": FIXED, "dvac": DEPLOYABLE, "dvac-variant": DEPLOYABLE, "te": DEPLOYABLE, "random": NULL_MODEL,
                 "speed": DEPLOYABLE, "disagree": DEPLOYABLE, "spread": DEPLOYABLE, "bid": DEPLOYABLE,
-                "oracle-shadow": ORACLE, "oracle-hindsight": ORACLE, "oracle-label": ORACLE}
+                "oracle-shadow": ORACLE, "oracle-hindsight": ORACLE}
     assert {f.kind: f.role for f in FAMILIES} == expected
     assert {k: kind_role(k) for k in expected} == expected
     for family in FAMILIES:

@@ -9,7 +9,9 @@ chunk (:data:`dvac.execution.features.FEATURE_NAMES`, computed by the same
 given, receives each decision as a dict as well (env id, step, candidates, outcomes, features): a hook that
 needs no change to the oracle's look-ahead.
 
-Run it on training layouts (``dvac.bench.decisions.labelling_seeds``, disjoint from the evaluation seeds):
+It is not one of the built-in :data:`~dvac.execution.FAMILIES` (it is no new strategy: its decisions are
+oracle-hindsight's, so the peers preset need not measure it); :func:`labelling_registered` adds it for a
+``with`` block, as :mod:`dvac.bench.labelling` does. Run it on training layouts (``dvac.bench.decisions.labelling_seeds``, disjoint from the evaluation seeds):
 its episodes are written, resumed and fingerprinted like every other unit's.
 """
 
@@ -17,7 +19,8 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -28,7 +31,7 @@ from .context import ORACLE, BuildContext, Needs
 from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker
 from .oracle import HindsightConfig, HindsightFamily, HindsightOracle
 
-__all__ = ["LabellingOracle", "LabellingFamily", "previous_remainders"]
+__all__ = ["LabellingOracle", "LabellingFamily", "previous_remainders", "labelling_registered"]
 
 
 def previous_remainders(executor: ChunkExecutor, env_ids: np.ndarray) -> list[np.ndarray]:
@@ -118,3 +121,20 @@ class LabellingFamily:
         return LabellingOracle(policy, config, state_of=sim.state_of, make_env=sim.make_env, noise_for=sim.noise_for,
                                lookahead_policy=sim.lookahead_policy, task_index=sim.task_index,
                                num_envs=context.num_envs, record=context.record)
+
+
+@contextmanager
+def labelling_registered() -> Iterator[LabellingFamily]:
+    """The ``oracle-label`` family registered for the ``with`` block (left as it is when it already was, so
+    blocks nest); the rest of the process, other tests included, sees only the built-in families."""
+    from .registry import families, register, unregister
+
+    for family in families():
+        if family.kind == LabellingFamily.kind:
+            yield family
+            return
+    family = register(LabellingFamily())
+    try:
+        yield family
+    finally:
+        unregister(family.kind)

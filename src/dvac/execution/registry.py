@@ -39,7 +39,6 @@ from .disagreement import DisagreeFamily
 from .dvac_variants import DVACVariantFamily
 from .ensemble import TEFamily
 from .fixed import FixedConfig, FixedFamily
-from .labelling import LabellingFamily
 from .multi_sample import SpreadFamily
 from .naming import format_number
 from .oracle import HindsightFamily, ShadowFamily
@@ -116,7 +115,6 @@ FAMILIES: tuple[StrategyFamily, ...] = (
     BIDFamily(),           # bid-N4-n4, bid-N4-n4-fwd                  bid.py
     ShadowFamily(),        # oracle-shadow-eps0.05                     oracle.py
     HindsightFamily(),     # oracle-hindsight-k10 (needs the simulator) oracle.py
-    LabellingFamily(),     # oracle-label-k10: hindsight + features     labelling.py
 )
 """The built-in strategy families, in the order help texts list them."""
 
