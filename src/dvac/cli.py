@@ -456,7 +456,8 @@ def _os_error(err: OSError, cmd: Any) -> str:
 
 
 def _name(cmd: Any) -> str:
-    return type(cmd).__name__.lower()
+    """The subcommand's name as typed (``fit-gate``, not the class name)."""
+    return next((name for name, (kind, _) in COMMANDS.items() if isinstance(cmd, kind)), type(cmd).__name__.lower())
 
 
 if __name__ == "__main__":

@@ -82,4 +82,5 @@ def test_fit_gate_command_writes_plain_artifacts(tmp_path, capsys) -> None:
     # errors: exit code != 0 and one line naming what
     assert main(["fit-gate", str(tmp_path / "nowhere"), "--out", str(out)]) != 0
     assert main(["fit-gate", str(run), "--out", str(out), "--c", "0"]) != 0
-    assert "c must be" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "dvac fit-gate: error:" in err and "c must be" in err
