@@ -91,6 +91,9 @@ class Collect:
     perturb_fraction: float = 0.0
     """Share of recovery demonstrations: the object is displaced as in the perturbed condition (default window
     and magnitude) and the expert recovers; failed recoveries are dropped and counted (0: none, as before)."""
+    modes: int = 1
+    """K expert modes (a detour left / right / above on the task's transport leg, drawn from each layout seed;
+    see dvac.bench.envs.modes); 1: MetaWorld's expert unchanged, as before."""
 
 
 @dataclass(frozen=True)
@@ -234,7 +237,7 @@ def _collect(cmd: Collect) -> None:
     out = cmd.out or Path("runs/data") / cmd.task
     check_writable(out, "output directory")
     collect(cmd.task, cmd.episodes, seed=cmd.seed, action_noise_std=cmd.noise, out_dir=out, overwrite=cmd.overwrite,
-            perturb_fraction=cmd.perturb_fraction)
+            perturb_fraction=cmd.perturb_fraction, modes=cmd.modes)
     print(f"[dvac] dataset: {out}")
 
 

@@ -242,12 +242,14 @@ def _roll_out(unit: WorkUnit, env_config: Any, method: MethodSpec, policy: Any, 
     obs = np.zeros((num_envs, envs.observation_dim))
     prev_obs = np.zeros_like(obs)
     inference_s = np.zeros(num_envs)
+    hand_paths: list[list[np.ndarray]] = [[] for _ in range(num_envs)]  # obs[:3] before each step
     done = _Done()
 
     def start(slot: int) -> None:
         seed = int(todo.popleft())
         obs[slot] = envs.reset_slot(slot, seed)
         prev_obs[slot] = obs[slot]
+        hand_paths[slot] = []
         executor.reset([slot], seeds=[seed])  # a strategy's own randomness follows the episode, not the slot
         executor.pop_records(slot)
         inference_s[slot] = 0.0
@@ -271,13 +273,16 @@ def _roll_out(unit: WorkUnit, env_config: Any, method: MethodSpec, policy: Any, 
             inference_s[replanned] += elapsed / replanned.size
             done.calls += 1
             done.inference_s += elapsed
+        for slot in active:
+            hand_paths[slot].append(obs[slot, :3].copy())
         result = envs.step(actions, active)
         prev_obs[active] = obs[active]
         obs[active] = result.obs
         for j in np.flatnonzero(result.done):
             slot = int(active[j])
             rec = _episode_record(unit, env_config, method, horizon, executor, slot, result.summaries[j],
-                                  float(inference_s[slot]), float(result.sim_time_s[j]), fingerprint)
+                                  float(inference_s[slot]), float(result.sim_time_s[j]), fingerprint,
+                                  hand_paths[slot])
             _write_episode(unit.path, rec)
             done.episodes += 1
             done.successes += int(rec["success"])
@@ -299,6 +304,7 @@ def _episode_record(
     inference_s: float,
     sim_s: float,
     fingerprint: dict[str, Any],
+    hand_path: list[np.ndarray],
 ) -> dict[str, Any]:
     decisions = executor.pop_records(slot)
     return episode_record(
@@ -327,6 +333,8 @@ def _episode_record(
                            **_trace_extra(d))
                for d in decisions],
         fingerprint=fingerprint,
+        # The end-effector position (obs[:3], millimetres) before each step: mode switches are read from it.
+        hand_path=np.rint(np.asarray(hand_path, dtype=np.float64).reshape(-1, 3) * 1000.0).astype(int),
     )
 
 

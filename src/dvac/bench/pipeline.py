@@ -98,6 +98,7 @@ def prepare_data(
             seed=1000 * i,
             action_noise_std=preset.demo_action_noise,
             perturb_fraction=preset.demo_perturb_fraction,
+            modes=preset.demo_modes,
             out_dir=path,
             overwrite=redo,
             progress=progress,

@@ -61,6 +61,9 @@ class BenchPreset:
     demo_perturb_fraction: float = 0.0
     """Share of recovery demonstrations, ``collect(..., perturb_fraction=...)``: the object displaced as in the
     ``perturbed`` condition (default window and magnitude) and the expert recovering; 0 = none."""
+    demo_modes: int = 1
+    """K, the expert's modes in the demonstrations, ``collect(..., modes=K)`` (:mod:`dvac.bench.envs.modes`: a
+    detour left / right / above on the task's transport leg, drawn per layout seed); 1 = MetaWorld's expert."""
     multitask: bool = False
     """Train one policy over all tasks (conditioned on the task) instead of one per task."""
     policy: dict[str, Any] = field(default_factory=dict)
@@ -93,10 +96,22 @@ class BenchPreset:
             require_int(name, getattr(self, name), low=1)
         require_int("latency_steps", self.latency_steps, low=0)
         require_float("demo_perturb_fraction", self.demo_perturb_fraction, low=0.0, high=1.0)
+        self._check_demo_modes()
         for method in self.methods:
             parse_method(method)
         if not self.train_seeds:
             raise ValueError("train_seeds must name at least one seed")
+
+    def _check_demo_modes(self) -> None:
+        from .envs.config import resolve_task
+        from .envs.modes import MAX_MODES, MODE_TASKS
+
+        require_int("demo_modes", self.demo_modes, low=1, high=MAX_MODES)
+        if self.demo_modes > 1:
+            without = [t for t, _ in self.cases if resolve_task(t) not in MODE_TASKS]
+            if without:
+                raise ValueError(f"demo_modes={self.demo_modes} needs tasks with modes ({sorted(MODE_TASKS)}); "
+                                 f"these have none: {without}")
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -147,6 +162,8 @@ class BenchPreset:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["cases"] = [list(c) for c in self.cases]
+        if self.demo_modes == 1:  # absent at 1, so the run.json of a unimodal run reads as before the field
+            del d["demo_modes"]
         return d
 
 

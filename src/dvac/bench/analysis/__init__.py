@@ -36,6 +36,7 @@ import os
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
+from dvac.bench.analysis.choice_window import choice_window_summary
 from dvac.bench.analysis.frontier import (
     DEFAULT_BASELINE,
     DEFAULT_BOOTSTRAP_SEED,
@@ -157,6 +158,7 @@ def analyze(
         "latency": latency_table(run, latency_s),
         "phase_labels": phase_label_stats(run),
         "online_consistency": online_consistency(run),
+        "choice_window": choice_window_summary(run),
         "missing": [dict(m) for m in run.missing],
         "notes": list(run.notes),
     }

@@ -40,6 +40,20 @@ def _number(record: Any, name: str, kind: type, where: str) -> Any:
     return kind(value)
 
 
+def _hand_path(record: Mapping[str, Any], steps: int, where: str) -> np.ndarray | None:
+    """The record's optional ``hand_path`` (millimetre integers, one xyz per step) in metres; None if absent."""
+    raw = record.get("hand_path")
+    if raw is None:
+        return None
+    try:
+        path = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: hand_path must be a list of [x, y, z] millimetres: {exc}") from exc
+    if path.shape != (steps, 3):
+        raise ValueError(f"{where}: hand_path must have one [x, y, z] per step ({steps}), got shape {path.shape}")
+    return path / 1000.0
+
+
 def _integers(record: Mapping[str, Any], name: str, where: str) -> np.ndarray:
     """``record[name]`` as an int64 (n,) array; ValueError naming the place and the field otherwise."""
     values = record[name]
@@ -89,6 +103,8 @@ class Episode:
     """float64 (C,): V_total = sum_k V(k) per call."""
     variance: np.ndarray
     """float64 (C, H): the denoising variance V(k) of each call's chunk."""
+    hand_path: np.ndarray | None = None
+    """float64 (T, 3): the end-effector position (metres) before each step; None in records that lack it."""
 
     @property
     def key(self) -> UnitKey:
@@ -189,6 +205,7 @@ class Episode:
             tau=tau,
             v_total=v_total,
             variance=variance,
+            hand_path=_hand_path(record, steps, where),
         )
 
 

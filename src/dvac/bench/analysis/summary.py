@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from dvac._validate import require_float
+from dvac.bench.analysis.choice_window import choice_window_summary
 from dvac.bench.analysis.frontier import (
     AXES,
     AXIS_LABELS,
@@ -253,6 +254,7 @@ def summarize(run: Run, *, resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAU
         "frontier": frontier,
         "vs_baseline": _vs_baseline_rows(cases, baseline),
         "reaction": reaction_summary(run),
+        "choice_window": choice_window_summary(run),
         "missing": [dict(m) for m in run.missing],
         "config": dict(run.config),
         "versions": dict(run.versions),

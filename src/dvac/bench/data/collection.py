@@ -59,6 +59,15 @@ from dvac.bench.envs import (
     make_env,
     resolve_task,
 )
+from dvac.bench.envs.modes import (
+    DETOUR_OFFSET_M,
+    MAX_DETOUR_STEPS,
+    MAX_MODES,
+    MODE_TASKS,
+    VIA_TOLERANCE_M,
+    ModalExpert,
+    mode_names,
+)
 from dvac.records import package_versions
 
 __all__ = [
@@ -87,6 +96,9 @@ def rollout_expert(
     """
     noise_rng = np.random.default_rng(np.random.SeedSequence([int(layout_seed), _DART_STREAM]))
     obs, _ = env.reset(seed=int(layout_seed))
+    modal = isinstance(expert, ModalExpert)
+    if modal:
+        expert.begin_episode(int(layout_seed))
     observations, labels, executed, rewards, successes, operating = [], [], [], [], [], []
     first_success: int | None = None
     stop_after = 0 if steps_after_success is None else int(steps_after_success)
@@ -125,7 +137,14 @@ def rollout_expert(
         successes=np.asarray(successes, dtype=bool),
         operating_raw=np.asarray(operating, dtype=bool),
         perturbations=env.perturbations,
+        mode=expert.mode if modal else None,
+        choice_window=_window_within(expert.choice_window if modal else None, len(labels)),
     )
+
+
+def _window_within(window: tuple[int, int] | None, steps: int) -> tuple[int, int] | None:
+    """A choice window cut at the episode's end (``steps`` frames); None stays None."""
+    return None if window is None else (int(window[0]), min(int(window[1]), int(steps)))
 
 
 def collect(
@@ -141,6 +160,7 @@ def collect(
     overwrite: bool = False,
     progress: bool = False,
     perturb_fraction: float = 0.0,
+    modes: int = 1,
 ) -> Path:
     """Collect ``num_episodes`` successful scripted-expert demonstrations of ``task``.
 
@@ -159,6 +179,11 @@ def collect(
         perturb_fraction: share of the kept demonstrations that are recovery demonstrations
             (in [0, 1]; see the module docstring); needs a ``clean`` ``env_config``, whose
             perturbation fields (window, magnitude, count) the perturbed attempts use.
+        modes: K, the number of expert modes (:mod:`dvac.bench.envs.modes`); each attempt's mode is
+            drawn from its layout seed. 1 (the default): MetaWorld's expert unchanged, and the dataset
+            and its metadata are the ones collected before the option existed, bit for bit. K > 1
+            needs a task of :data:`dvac.bench.envs.modes.MODE_TASKS`; ``meta.json`` then records
+            every kept demonstration's mode and choice window, and its ``request`` records K.
 
     Returns:
         The dataset directory (load it with :func:`load_dataset`).
@@ -172,10 +197,11 @@ def collect(
     max_attempts = _checked_attempt_budget(num_episodes, seed, action_noise_std, steps_after_success, max_attempts)
     overwrite = require_bool("overwrite", overwrite)
     perturb_fraction = require_float("perturb_fraction", perturb_fraction, low=0.0, high=1.0)
+    modes = _checked_modes(task, modes)
     config, perturbed_config = _collection_configs(task, env_config, perturb_fraction)
     out_dir = Path(out_dir)
     request = _collection_request(task, num_episodes, seed, action_noise_std, steps_after_success, config,
-                                  perturb_fraction)
+                                  perturb_fraction, modes)
     if holds_anything(out_dir) and not overwrite:
         return reuse_dataset(out_dir, request)
 
@@ -191,6 +217,7 @@ def collect(
         steps_after_success=steps_after_success,
         perturb_fraction=perturb_fraction,
         progress=progress,
+        modes=modes,
     )
     kept, dropped = attempts.kept, attempts.dropped
     if len(kept) < num_episodes:
@@ -203,6 +230,8 @@ def collect(
     meta = _dataset_meta(task, request, int(max_attempts), attempts, table.num_rows, action_noise_std, started)
     if perturbed_config is not None:
         meta["perturbation"] = attempts.recovery.to_meta(perturb_fraction, perturbed_config)
+    if modes > 1:
+        meta["modes"] = _modes_meta(modes, kept)
     write_dataset_atomically(out_dir, table, meta, overwrite=overwrite)
     return out_dir
 
@@ -252,6 +281,7 @@ def _collection_request(
     steps_after_success: int,
     config: EnvConfig,
     perturb_fraction: float,
+    modes: int = 1,
 ) -> dict[str, Any]:
     """``meta.json``'s ``request``: what determines the contents (max_attempts only decides whether collect
     gives up), so that a reused dataset is the one asked for."""
@@ -265,7 +295,33 @@ def _collection_request(
     }
     if perturb_fraction > 0:  # absent at 0, so older datasets keep matching their request
         request["perturb_fraction"] = perturb_fraction
+    if modes > 1:  # absent at 1 likewise, so a K-mode dataset never passes for a unimodal one
+        request["modes"] = modes
     return request
+
+
+def _checked_modes(task: str, modes: int) -> int:
+    """``modes`` checked: an int in [1, MAX_MODES], and K > 1 only for a task that has modes."""
+    modes = require_int("modes", modes, low=1, high=MAX_MODES)
+    if modes > 1 and task not in MODE_TASKS:
+        raise ValueError(f"modes={modes} needs a task with modes ({sorted(MODE_TASKS)}), got task={task!r}")
+    return modes
+
+
+def _modes_meta(modes: int, kept: list[ExpertEpisode]) -> dict[str, Any]:
+    """``meta.json``'s ``modes`` section: K, the modes' names and every kept demonstration's mode and window."""
+    return {
+        "num_modes": modes,
+        "names": list(mode_names(modes)),
+        "draw": "mode = numpy default_rng(SeedSequence([layout_seed, 0x30DE])).integers(num_modes)",
+        "detour": {"offset_m": DETOUR_OFFSET_M, "via_tolerance_m": VIA_TOLERANCE_M,
+                   "max_detour_steps": MAX_DETOUR_STEPS},
+        "choice_window": "[start, stop): start = the step the detour began, stop = the step it reached its "
+                         "via-point plus as many steps again; null where the detour did not finish",
+        "episode_modes": [int(e.mode) for e in kept],
+        "choice_windows": [None if e.choice_window is None else [int(e.choice_window[0]), int(e.choice_window[1])]
+                           for e in kept],
+    }
 
 
 @dataclass(frozen=True)
@@ -290,11 +346,12 @@ def _run_attempts(
     steps_after_success: int,
     perturb_fraction: float,
     progress: bool,
+    modes: int = 1,
 ) -> _Attempts:
     """Roll out attempts ``seed, seed + 1, ...`` until ``num_episodes`` succeed or ``max_attempts`` are spent."""
     env = make_env(config, seed=seed)
     perturbed_env = None if perturbed_config is None else make_env(perturbed_config, seed=seed)
-    expert = expert_policy(task)
+    expert = expert_policy(task) if modes == 1 else ModalExpert(task, modes)
     kept: list[ExpertEpisode] = []
     dropped: list[int] = []
     recovery = RecoveryLog()

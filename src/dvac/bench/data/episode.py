@@ -24,3 +24,5 @@ class ExpertEpisode:
     successes: np.ndarray  # (T,) bool
     operating_raw: np.ndarray  # (T,) bool
     perturbations: tuple = ()  # PerturbationRecord of every displacement applied, in step order
+    mode: int | None = None  # the expert's mode (dvac.bench.envs.modes); None: MetaWorld's expert unchanged
+    choice_window: tuple[int, int] | None = None  # [start, stop) steps where the modes part; None: none

@@ -33,6 +33,7 @@ from dvac.bench.analysis import (
 )
 from dvac.bench.analysis.frontier import DEFAULT_BASELINE
 from dvac.bench.analysis.summary import task_cell
+from dvac.bench.report.choice_window_blocks import choice_window_blocks
 from dvac.bench.report.figures import FIGURE_DPI, FIGURE_SIZE_IN, write_figures
 from dvac.bench.report.frontier_blocks import baseline_blocks, frontier_blocks
 from dvac.bench.report.headline_text import SIGNIFICANCE_LEVEL, headlines, method_label
@@ -137,6 +138,7 @@ def _document(run: Run, summary: Mapping[str, Any], analysis: Mapping[str, Any],
     blocks += frontier_blocks(summary, frontier_figures)
     blocks += baseline_blocks(summary, DEFAULT_BASELINE)
     blocks += reaction_blocks(summary.get("reaction") or {})
+    blocks += choice_window_blocks(summary.get("choice_window") or {})
 
     blocks += [Block("h2", text="Paired breakdown (identical seeds, exact McNemar)")]
     if summary["paired"]:
