@@ -45,6 +45,36 @@ SMOKE_PEERS = (
 )
 """One method of each peer family, for the smoke preset."""
 
+MULTIMODAL_TASKS = ("peg-insert-side-v3", "push-v3", "pick-place-v3", "reach-v3", "assembly-v3", "hammer-v3")
+"""The multimodal presets' tasks: the quick tasks and three where a route is chosen on a transport leg (a free
+reach; carrying the wrench to the peg; carrying the hammer to the nail); every one of their two modes succeeds on
+>= 90 % of 30 layouts under the collection's DART noise (README, "Multimodal demonstrations")."""
+
+MULTIMODAL_METHODS = (
+    *(f"fixed-{n}" for n in DENSE_FIXED),
+    "dvac-alpha2", "dvac-alpha3",
+    "random-mean4", "random-mean12",
+    "speed-thr0.3", "dvac-alpha2-smooth3", "spread-S4-elbow", "te-m0.01",
+    "oracle-hindsight-k10",
+    "bid-N4-n4",
+    "disagree-eps0.1", "disagree-eps0.3", "disagree-s4-eps0.1", "disagree-s4-eps0.3",
+)
+"""Every quick strategy, BID (commit to a coherent mode) and the disagreement rules."""
+
+
+def _multimodal(name: str, demo_modes: int) -> BenchPreset:
+    """The multimodal recipe (the quick recipe on :data:`MULTIMODAL_TASKS`, every case clean) with K modes."""
+    return BenchPreset(
+        name=name,
+        cases=tuple((task, "clean") for task in MULTIMODAL_TASKS),
+        demos_per_task=40,
+        demo_modes=demo_modes,
+        train={"steps": 2500},
+        episodes=50,
+        methods=MULTIMODAL_METHODS,
+        max_episode_steps=300,
+    )
+
 
 @dataclass(frozen=True)
 class BenchPreset:
@@ -239,6 +269,11 @@ PRESETS: dict[str, BenchPreset] = {
         ),
         max_episode_steps=300,
     ),
+    # Policies trained on two-mode demonstrations, and their unimodal control: the same tasks, recipe, methods and
+    # evaluation layouts, each in its own run directory (a case is (task, condition, train seed), so the two
+    # trainings of one case cannot share a run); pair them by method and layout seed (README).
+    "multimodal": _multimodal("multimodal", 2),
+    "multimodal-control": _multimodal("multimodal-control", 1),
     # Hours: MT10 plus harder tasks, clean and perturbed, a multi-task policy, 3 training seeds.
     "full": BenchPreset(
         name="full",

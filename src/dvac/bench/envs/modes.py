@@ -1,9 +1,10 @@
 """Multimodal scripted experts: K distinct ways of doing a task, each a detour around MetaWorld's expert.
 
 A mode is a *via-point detour on the task's main transport leg*, the point where a person doing the
-task by hand would choose a route: once the trigger of the task fires (the object has left its
-resting place, i.e. it is being carried or pushed to the goal; for reach, the hand has covered 30 %
-of its way to the goal), the expert is replaced by a straight move to a via-point placed halfway
+task by hand would choose a route: once the trigger of the task fires (the object has moved 2 cm
+from where it lay when the hand first came within 6 cm of it, i.e. it is being carried or pushed to
+the goal, not merely settling after the reset; for reach, the hand has covered 30 % of its way to
+the goal), the expert is replaced by a straight move to a via-point placed halfway
 between the hand and the expert's destination of that leg, offset by :data:`DETOUR_OFFSET_M`
 
 * ``left``:  +offset along the horizontal normal of the leg (counter-clockwise from its direction),
@@ -63,6 +64,7 @@ MAX_DETOUR_STEPS = 40
 _DETOUR_GAIN = 10.0  # MetaWorld's experts' own proportional gain on most tasks
 _MODE_STREAM = 0x30DE  # mixed into the layout seed for the mode draw
 _OBJECT_MOVED_M = 0.02  # the object has left its resting place
+_HAND_AT_OBJECT_M = 0.06  # the hand is at the object (the experts grasp within a few cm of obs[4:7])
 _REACH_PROGRESS = 0.3  # reach: the share of the way to the goal covered before the detour
 
 
@@ -75,7 +77,7 @@ class _TaskModes:
     """Where a task's modes part: the trigger and the destination of the leg the detour bends."""
 
     trigger: str
-    """``"object_moved"`` (obs[4:7] moved > 2 cm from its first value) or ``"hand_progress"``."""
+    """``"object_moved"`` (obs[4:7] moved > 2 cm since the hand reached it) or ``"hand_progress"``."""
     destination: Callable[[np.ndarray], np.ndarray]
     """obs (39,) -> xyz (3,) the expert heads for on that leg."""
 
@@ -149,6 +151,7 @@ class ModalExpert:
     def _reset_state(self) -> None:
         self._step = 0
         self._first_obs: np.ndarray | None = None
+        self._rest: np.ndarray | None = None  # the object's position when the hand first reached it
         self._start: int | None = None  # the step the trigger fired
         self._via: np.ndarray | None = None
         self._reached: int | None = None  # the step the detour ended
@@ -173,7 +176,11 @@ class ModalExpert:
     def _triggered(self, obs: np.ndarray) -> bool:
         first = self._first_obs
         if self._spec.trigger == "object_moved":
-            return float(np.linalg.norm(obs[4:7] - first[4:7])) > _OBJECT_MOVED_M
+            if self._rest is None:
+                if float(np.linalg.norm(obs[:3] - obs[4:7])) < _HAND_AT_OBJECT_M:
+                    self._rest = obs[4:7].copy()
+                return False
+            return float(np.linalg.norm(obs[4:7] - self._rest)) > _OBJECT_MOVED_M
         total = float(np.linalg.norm(self._spec.destination(first) - first[:3]))
         covered = float(np.linalg.norm(obs[:3] - first[:3]))
         return covered >= _REACH_PROGRESS * total
