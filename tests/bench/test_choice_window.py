@@ -116,3 +116,30 @@ def test_the_summary_is_empty_without_modes_and_counts_switches_with_them():
     assert summary["num_modes"] == 2 and row["switches_mean"] == 1.0 and row["switched_share"] == 1.0
     assert row["v_diff"]["mean"] == pytest.approx(1.0)
     assert choice_window_summary(SimpleNamespace(config={}, units=[key], episodes={key: episodes})) == {}
+
+
+def test_evaluation_records_carry_the_end_effector_path(tmp_path):
+    """One tiny-policy episode: one hand position per step, the first the layout's reset position, in mm."""
+    pytest.importorskip("torch")
+    from bench.policies import TINY, make_checkpoint
+    from dvac.bench.analysis.run import Episode
+    from dvac.bench.envs import EnvConfig, make_env
+    from dvac.bench.evaluate import WorkUnit, run_unit
+    from dvac.records import read_jsonl
+    from dvac.rundir import episodes_path
+
+    checkpoint = make_checkpoint(tmp_path / "policy", **TINY)
+    seed = 1_000_000
+    run_unit(WorkUnit(run_dir=str(tmp_path / "run"), checkpoint=str(checkpoint), task="reach-v3", condition="clean",
+                      method="fixed-4", seeds=(seed,), env={"max_episode_steps": 12},
+                      eval={"num_envs": 1, "num_steps": 2, "tail": 2}))
+    (record,) = read_jsonl(episodes_path(tmp_path / "run", UnitKey("reach-v3", "clean", "fixed-4")))
+    env = make_env(EnvConfig("reach-v3", max_episode_steps=12), seed=seed)
+    obs, _ = env.reset(seed=seed)
+    env.close()
+    assert len(record["hand_path"]) == record["steps"] == 12
+    assert np.allclose(np.asarray(record["hand_path"][0]) / 1000.0, obs[:3], atol=6e-4)
+    episode = Episode.from_record(record)
+    assert episode.hand_path.shape == (12, 3) and np.allclose(episode.hand_path[0], obs[:3], atol=6e-4)
+    with pytest.raises(ValueError, match="hand_path must have one"):
+        Episode.from_record({**record, "hand_path": record["hand_path"][:5]})
