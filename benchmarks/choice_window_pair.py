@@ -1,4 +1,5 @@
-"""A multimodal run beside its unimodal control: success, calls, the choice window and mode switches per method.
+"""A multimodal run beside its unimodal control: success, calls, frontier and null gaps, the choice window and mode
+switches per method.
 
 Both runs must have the same tasks, methods and evaluation layouts (``dvac bench --preset multimodal`` and
 ``--preset multimodal-control`` with the same overrides). The choice windows and mode templates are the
@@ -14,9 +15,7 @@ import argparse
 import dataclasses
 import json
 
-import numpy as np
-
-from dvac.bench.analysis import load_run
+from dvac.bench.analysis import load_run, summarize
 from dvac.bench.analysis.choice_window import (
     cached_templates,
     choice_window_summary,
@@ -25,14 +24,11 @@ from dvac.bench.analysis.choice_window import (
 )
 
 
-def _per_method(run, task):
-    out = {}
-    for key in run.units:
-        if key.task == task:
-            eps = run.episodes[key]
-            out[key.method] = {"episodes": len(eps), "success": float(np.mean([e.success for e in eps])),
-                               "calls": float(np.mean([e.policy_calls for e in eps]))}
-    return out
+def _per_method(summary, task):
+    """Per method of ``task``: episodes, success, calls, and the frontier and null gaps with their CIs."""
+    keep = ("episodes", "success_rate", "replans_mean", "exec_len_mean", "frontier_gap", "frontier_gap_ci95",
+            "null_gap", "null_gap_ci95")
+    return {r["method"]: {k: r.get(k) for k in keep} for r in summary["rows"] if r["task"] == task}
 
 
 def main() -> None:
@@ -47,6 +43,8 @@ def main() -> None:
         raise SystemExit(f"{args.multimodal} was not trained on multimodal demonstrations (demo_modes=1)")
     max_steps = int(run_a.config.get("max_episode_steps", 300))
     out = {"num_modes": num_modes, "tasks": []}
+    summaries = {"multimodal": summarize(run_a, resamples=args.resamples),
+                 "control": summarize(run_b, resamples=args.resamples)}
     for task in run_a.tasks:
         eps_a = [e for k in run_a.units if k.task == task for e in run_a.episodes[k]]
         eps_b = [e for k in run_b.units if k.task == task for e in run_b.episodes[k]]
@@ -56,7 +54,7 @@ def main() -> None:
         control = dataclasses.replace(run_b, config={**run_b.config, "demo_modes": num_modes})
         out["tasks"].append({
             "task": task,
-            "outcomes": {"multimodal": _per_method(run_a, task), "control": _per_method(run_b, task)},
+            "outcomes": {side: _per_method(summary, task) for side, summary in summaries.items()},
             "window_multimodal": choice_window_summary(run_a, templates={task: templates},
                                                        resamples=args.resamples)["cases"],
             "window_control": choice_window_summary(control, templates={task: templates},

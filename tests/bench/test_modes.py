@@ -118,3 +118,26 @@ def test_every_mode_task_is_a_metaworld_task():
     from dvac.bench.envs import TASKS
 
     assert set(MODE_TASKS) <= set(TASKS)
+
+
+def test_a_carry_detour_starts_only_once_the_hand_holds_the_moving_object():
+    """The object settling after the reset must not start the detour: it starts after the hand reached the
+    object, when the object has moved 2 cm from where it lay then."""
+    env = make_env(EnvConfig("push", terminate_on_success=False), seed=4)
+    expert = ModalExpert("push", 2)
+    obs, _ = env.reset(seed=4)
+    expert.begin_episode(4, 0)
+    observations = []
+    for _ in range(150):
+        observations.append(obs.copy())
+        obs, _, _, _, info = env.step(expert(obs))
+        if expert.choice_window is not None:
+            break
+    env.close()
+    observations = np.asarray(observations)
+    start = expert.choice_window[0]
+    near = np.linalg.norm(observations[:, :3] - observations[:, 4:7], axis=1) < 0.06
+    reached = int(np.argmax(near))
+    assert near.any() and reached < start
+    assert np.linalg.norm(observations[start, 4:7] - observations[reached, 4:7]) > 0.02
+    assert np.linalg.norm(observations[start - 1, 4:7] - observations[reached, 4:7]) <= 0.02

@@ -95,6 +95,8 @@ MODE_TASKS: dict[str, _TaskModes] = {
     "assembly-v3": _TaskModes("object_moved", lambda o: o[-3:] + np.array([0.12, 0.0, 0.14])),
     # Carry the hammer to the expert's point in front of the nail.
     "hammer-v3": _TaskModes("object_moved", lambda o: np.array([0.05, 0.71, 0.16])),
+    # Carry the ball to the expert's point above the hoop.
+    "basketball-v3": _TaskModes("object_moved", lambda o: np.array([o[-3], 0.875, 0.35])),
 }
 """Tasks that have modes, with their choice points (see the module docstring)."""
 
