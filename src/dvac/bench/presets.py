@@ -45,11 +45,11 @@ SMOKE_PEERS = (
 )
 """One method of each peer family, for the smoke preset."""
 
-MULTIMODAL_TASKS = ("push-v3", "pick-place-v3", "reach-v3", "assembly-v3", "basketball-v3")
+MULTIMODAL_TASKS = ("push-v3", "pick-place-v3", "reach-v3", "assembly-v3")
 """The multimodal presets' tasks: those of the quick tasks and of the tasks where a route is chosen on a transport
-leg (a free reach; carrying the wrench to the peg; carrying the ball to the hoop) on which both modes of K = 2
-succeed on >= 90 % of 30 layouts under the collection's DART noise. Left out, measured: peg-insert-side (right
-detour 22/30; its unchanged expert 26/30) and hammer (left detour 18/30) (README, "Multimodal demonstrations")."""
+leg (a free reach; carrying the wrench to the peg) on which both modes of K = 2 succeed on >= 90 % of 30 layouts
+under the collection's DART noise. Left out, measured: peg-insert-side (right detour 22/30), hammer (left detour
+18/30) and basketball (left 22/30, right 18/30) (README, "Multimodal demonstrations")."""
 
 MULTIMODAL_METHODS = (
     *(f"fixed-{n}" for n in DENSE_FIXED),
