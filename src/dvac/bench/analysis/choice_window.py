@@ -285,14 +285,19 @@ def run_num_modes(run: Any) -> int:
 def cached_templates(run_dir: Any, task: str, seeds: Sequence[int], num_modes: int,
                      max_episode_steps: int) -> dict[int, ModeTemplates]:
     """The mode templates of ``task`` on ``seeds``, read from the run's cache when it was made for the same
-    request (task, K, step limit, seeds), else rolled out (:func:`mode_templates`) and cached atomically."""
+    request (task, K, step limit, seeds, the detour's parameters), else rolled out (:func:`mode_templates`) and
+    cached atomically."""
     from pathlib import Path
 
     from dvac.records import atomic_write_json, canonical_json
 
     path = Path(run_dir) / TEMPLATES_DIR / f"{task}.json"
+    from dvac.bench.envs.modes import DETOUR_OFFSET_M, MAX_DETOUR_STEPS, VIA_TOLERANCE_M
+
     request = canonical_json({"task": task, "num_modes": int(num_modes), "max_episode_steps": int(max_episode_steps),
-                              "seeds": sorted(int(s) for s in seeds)})
+                              "seeds": sorted(int(s) for s in seeds),
+                              "detour": {"offset_m": DETOUR_OFFSET_M, "via_tolerance_m": VIA_TOLERANCE_M,
+                                         "max_detour_steps": MAX_DETOUR_STEPS}})
     if path.is_file():
         import json
 
