@@ -45,6 +45,37 @@ SMOKE_PEERS = (
 )
 """One method of each peer family, for the smoke preset."""
 
+MULTIMODAL_TASKS = ("push-v3", "pick-place-v3", "reach-v3", "assembly-v3")
+"""The multimodal presets' tasks: those of the quick tasks and of the tasks where a route is chosen on a transport
+leg (a free reach; carrying the wrench to the peg) on which both modes of K = 2 succeed on >= 90 % of 30 layouts
+under the collection's DART noise. Left out, measured: peg-insert-side (right detour 22/30), hammer (left detour
+18/30) and basketball (left 22/30, right 18/30) (README, "Multimodal demonstrations")."""
+
+MULTIMODAL_METHODS = (
+    *(f"fixed-{n}" for n in DENSE_FIXED),
+    "dvac-alpha2", "dvac-alpha3",
+    "random-mean4", "random-mean12",
+    "speed-thr0.3", "dvac-alpha2-smooth3", "spread-S4-elbow", "te-m0.01",
+    "oracle-hindsight-k10",
+    "bid-N4-n4",
+    "disagree-eps0.1", "disagree-eps0.3", "disagree-s4-eps0.1", "disagree-s4-eps0.3",
+)
+"""Every quick strategy, BID (commit to a coherent mode) and the disagreement rules."""
+
+
+def _multimodal(name: str, demo_modes: int) -> BenchPreset:
+    """The multimodal recipe (the quick recipe on :data:`MULTIMODAL_TASKS`, every case clean) with K modes."""
+    return BenchPreset(
+        name=name,
+        cases=tuple((task, "clean") for task in MULTIMODAL_TASKS),
+        demos_per_task=40,
+        demo_modes=demo_modes,
+        train={"steps": 2500},
+        episodes=50,
+        methods=MULTIMODAL_METHODS,
+        max_episode_steps=300,
+    )
+
 
 @dataclass(frozen=True)
 class BenchPreset:
@@ -61,6 +92,9 @@ class BenchPreset:
     demo_perturb_fraction: float = 0.0
     """Share of recovery demonstrations, ``collect(..., perturb_fraction=...)``: the object displaced as in the
     ``perturbed`` condition (default window and magnitude) and the expert recovering; 0 = none."""
+    demo_modes: int = 1
+    """K, the expert's modes in the demonstrations, ``collect(..., modes=K)`` (:mod:`dvac.bench.envs.modes`: a
+    detour left / right / above on the task's transport leg, drawn per layout seed); 1 = MetaWorld's expert."""
     multitask: bool = False
     """Train one policy over all tasks (conditioned on the task) instead of one per task."""
     policy: dict[str, Any] = field(default_factory=dict)
@@ -93,10 +127,22 @@ class BenchPreset:
             require_int(name, getattr(self, name), low=1)
         require_int("latency_steps", self.latency_steps, low=0)
         require_float("demo_perturb_fraction", self.demo_perturb_fraction, low=0.0, high=1.0)
+        self._check_demo_modes()
         for method in self.methods:
             parse_method(method)
         if not self.train_seeds:
             raise ValueError("train_seeds must name at least one seed")
+
+    def _check_demo_modes(self) -> None:
+        from .envs.config import resolve_task
+        from .envs.modes import MAX_MODES, MODE_TASKS
+
+        require_int("demo_modes", self.demo_modes, low=1, high=MAX_MODES)
+        if self.demo_modes > 1:
+            without = [t for t, _ in self.cases if resolve_task(t) not in MODE_TASKS]
+            if without:
+                raise ValueError(f"demo_modes={self.demo_modes} needs tasks with modes ({sorted(MODE_TASKS)}); "
+                                 f"these have none: {without}")
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -147,6 +193,8 @@ class BenchPreset:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["cases"] = [list(c) for c in self.cases]
+        if self.demo_modes == 1:  # absent at 1, so the run.json of a unimodal run reads as before the field
+            del d["demo_modes"]
         return d
 
 
@@ -222,6 +270,11 @@ PRESETS: dict[str, BenchPreset] = {
         ),
         max_episode_steps=300,
     ),
+    # Policies trained on two-mode demonstrations, and their unimodal control: the same tasks, recipe, methods and
+    # evaluation layouts, each in its own run directory (a case is (task, condition, train seed), so the two
+    # trainings of one case cannot share a run); pair them by method and layout seed (README).
+    "multimodal": _multimodal("multimodal", 2),
+    "multimodal-control": _multimodal("multimodal-control", 1),
     # Hours: MT10 plus harder tasks, clean and perturbed, a multi-task policy, 3 training seeds.
     "full": BenchPreset(
         name="full",
