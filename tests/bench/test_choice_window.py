@@ -118,8 +118,9 @@ def test_the_summary_is_empty_without_modes_and_counts_switches_with_them():
     assert choice_window_summary(SimpleNamespace(config={}, units=[key], episodes={key: episodes})) == {}
 
 
-def test_evaluation_records_carry_the_end_effector_path(tmp_path):
-    """One tiny-policy episode: one hand position per step, the first the layout's reset position, in mm."""
+def test_evaluation_records_carry_the_end_effector_path_when_asked(tmp_path):
+    """One tiny-policy episode with ``record_hand_path``: one hand position per step, the first the layout's
+    reset position, in mm; without it the record has no such field (records of other runs stay as they were)."""
     pytest.importorskip("torch")
     from bench.policies import TINY, make_checkpoint
     from dvac.bench.analysis.run import Episode
@@ -132,8 +133,13 @@ def test_evaluation_records_carry_the_end_effector_path(tmp_path):
     seed = 1_000_000
     run_unit(WorkUnit(run_dir=str(tmp_path / "run"), checkpoint=str(checkpoint), task="reach-v3", condition="clean",
                       method="fixed-4", seeds=(seed,), env={"max_episode_steps": 12},
-                      eval={"num_envs": 1, "num_steps": 2, "tail": 2}))
+                      eval={"num_envs": 1, "num_steps": 2, "tail": 2, "record_hand_path": True}))
     (record,) = read_jsonl(episodes_path(tmp_path / "run", UnitKey("reach-v3", "clean", "fixed-4")))
+    run_unit(WorkUnit(run_dir=str(tmp_path / "plain"), checkpoint=str(checkpoint), task="reach-v3",
+                      condition="clean", method="fixed-4", seeds=(seed,), env={"max_episode_steps": 12},
+                      eval={"num_envs": 1, "num_steps": 2, "tail": 2}))
+    (plain,) = read_jsonl(episodes_path(tmp_path / "plain", UnitKey("reach-v3", "clean", "fixed-4")))
+    assert "hand_path" not in plain and Episode.from_record(plain).hand_path is None
     env = make_env(EnvConfig("reach-v3", max_episode_steps=12), seed=seed)
     obs, _ = env.reset(seed=seed)
     env.close()

@@ -141,3 +141,19 @@ def test_a_carry_detour_starts_only_once_the_hand_holds_the_moving_object():
     assert near.any() and reached < start
     assert np.linalg.norm(observations[start, 4:7] - observations[reached, 4:7]) > 0.02
     assert np.linalg.norm(observations[start - 1, 4:7] - observations[reached, 4:7]) <= 0.02
+
+
+def test_only_the_multimodal_presets_record_the_hand_path(tmp_path):
+    """The multimodal presets and their control record the end-effector path; every other preset's run.json
+    and units read as before the option (no key), so their episode fingerprints are unchanged."""
+    from dvac.bench.pipeline import evaluation_units
+    from dvac.bench.presets import get_preset
+
+    for name, expected in (("quick", None), ("multimodal", True), ("multimodal-control", True)):
+        preset = get_preset(name)
+        checkpoints = {(task, seed): tmp_path / task for task in preset.tasks for seed in preset.train_seeds}
+        units = evaluation_units(preset, tmp_path / name, checkpoints)
+        assert {unit.eval.get("record_hand_path") for unit in units} == {expected}
+        assert preset.to_dict().get("record_hand_path") == expected
+    with pytest.raises(ValueError, match="record_hand_path"):
+        get_preset("quick").with_overrides(record_hand_path=1)

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 import dvac
-from dvac._validate import require_int
+from dvac._validate import require_bool, require_int
 from dvac.execution import BuildContext, MethodSpec, parse_method
 from dvac.records import episode_record, read_jsonl, trace_entry, write_episodes
 from dvac.rundir import UnitKey, episodes_path
@@ -61,12 +61,17 @@ class EvalConfig:
     latency_steps: int = 0
     """d, simulated inference delay: a chunk arrives d control steps after the observation it was planned
     from and runs from its index d (see :attr:`dvac.ChunkExecutor.latency`); 0 = instantaneous inference."""
+    record_hand_path: bool = False
+    """Each episode record carries ``hand_path``, the end-effector position (obs[:3], millimetres) before every
+    step, from which mode switches are counted; off by default (records stay as they are without it). Left out
+    of a unit's ``eval`` dict when off, so the fingerprints of runs without it are unchanged."""
 
     def __post_init__(self) -> None:
         for name in ("num_envs", "num_steps", "tail", "torch_threads"):
             require_int(name, getattr(self, name), low=1)
         for name in ("env_workers", "latency_steps"):
             require_int(name, getattr(self, name), low=0)
+        require_bool("record_hand_path", self.record_hand_path)
         if not 2 <= self.tail <= self.num_steps:
             raise ValueError(
                 f"tail must satisfy 2 <= tail <= num_steps={self.num_steps}, got tail={self.tail}"
@@ -242,6 +247,7 @@ def _roll_out(unit: WorkUnit, env_config: Any, method: MethodSpec, policy: Any, 
     obs = np.zeros((num_envs, envs.observation_dim))
     prev_obs = np.zeros_like(obs)
     inference_s = np.zeros(num_envs)
+    record_hand_path = bool(unit.eval.get("record_hand_path", False))
     hand_paths: list[list[np.ndarray]] = [[] for _ in range(num_envs)]  # obs[:3] before each step
     done = _Done()
 
@@ -273,8 +279,9 @@ def _roll_out(unit: WorkUnit, env_config: Any, method: MethodSpec, policy: Any, 
             inference_s[replanned] += elapsed / replanned.size
             done.calls += 1
             done.inference_s += elapsed
-        for slot in active:
-            hand_paths[slot].append(obs[slot, :3].copy())
+        if record_hand_path:
+            for slot in active:
+                hand_paths[slot].append(obs[slot, :3].copy())
         result = envs.step(actions, active)
         prev_obs[active] = obs[active]
         obs[active] = result.obs
@@ -282,7 +289,7 @@ def _roll_out(unit: WorkUnit, env_config: Any, method: MethodSpec, policy: Any, 
             slot = int(active[j])
             rec = _episode_record(unit, env_config, method, horizon, executor, slot, result.summaries[j],
                                   float(inference_s[slot]), float(result.sim_time_s[j]), fingerprint,
-                                  hand_paths[slot])
+                                  hand_paths[slot] if record_hand_path else None)
             _write_episode(unit.path, rec)
             done.episodes += 1
             done.successes += int(rec["success"])
@@ -304,7 +311,7 @@ def _episode_record(
     inference_s: float,
     sim_s: float,
     fingerprint: dict[str, Any],
-    hand_path: list[np.ndarray],
+    hand_path: list[np.ndarray] | None,
 ) -> dict[str, Any]:
     decisions = executor.pop_records(slot)
     return episode_record(
@@ -334,7 +341,8 @@ def _episode_record(
                for d in decisions],
         fingerprint=fingerprint,
         # The end-effector position (obs[:3], millimetres) before each step: mode switches are read from it.
-        hand_path=np.rint(np.asarray(hand_path, dtype=np.float64).reshape(-1, 3) * 1000.0).astype(int),
+        **({} if hand_path is None else
+           {"hand_path": np.rint(np.asarray(hand_path, dtype=np.float64).reshape(-1, 3) * 1000.0).astype(int)}),
     )
 
 

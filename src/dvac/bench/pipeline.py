@@ -208,9 +208,11 @@ def evaluation_units(
     eval_cfg = dataclasses.asdict(
         EvalConfig(
             num_envs=preset.num_envs, num_steps=preset.num_steps, tail=min(5, preset.num_steps),
-            latency_steps=preset.latency_steps,
+            latency_steps=preset.latency_steps, record_hand_path=preset.record_hand_path,
         )
     )
+    if not preset.record_hand_path:  # absent when off: the units and fingerprints of other runs stay as they were
+        del eval_cfg["record_hand_path"]
     units = []
     for task, condition in preset.cases:
         for train_seed in preset.train_seeds:

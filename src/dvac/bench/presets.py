@@ -10,7 +10,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from dvac._validate import require_float, require_int
+from dvac._validate import require_bool, require_float, require_int
 from dvac.execution import default_methods, parse_method
 
 __all__ = ["BenchPreset", "PRESETS", "get_preset", "DENSE_FIXED", "PEER_METHODS", "SAMPLING_PEER_METHODS"]
@@ -70,6 +70,7 @@ def _multimodal(name: str, demo_modes: int) -> BenchPreset:
         cases=tuple((task, "clean") for task in MULTIMODAL_TASKS),
         demos_per_task=40,
         demo_modes=demo_modes,
+        record_hand_path=True,
         train={"steps": 2500},
         episodes=50,
         methods=MULTIMODAL_METHODS,
@@ -119,6 +120,9 @@ class BenchPreset:
     """Parallel evaluation worker processes (the machine has 2 cores)."""
     latency_steps: int = 0
     """d, simulated inference delay in control steps for every method (see ``EvalConfig.latency_steps``)."""
+    record_hand_path: bool = False
+    """Episode records carry the end-effector path (``EvalConfig.record_hand_path``), from which mode switches
+    are counted: on for the multimodal presets and their control, off elsewhere (records stay as they were)."""
 
     def __post_init__(self) -> None:
         if not self.cases:
@@ -128,6 +132,7 @@ class BenchPreset:
         require_int("latency_steps", self.latency_steps, low=0)
         require_float("demo_perturb_fraction", self.demo_perturb_fraction, low=0.0, high=1.0)
         self._check_demo_modes()
+        require_bool("record_hand_path", self.record_hand_path)
         for method in self.methods:
             parse_method(method)
         if not self.train_seeds:
@@ -195,6 +200,8 @@ class BenchPreset:
         d["cases"] = [list(c) for c in self.cases]
         if self.demo_modes == 1:  # absent at 1, so the run.json of a unimodal run reads as before the field
             del d["demo_modes"]
+        if not self.record_hand_path:  # likewise absent when off
+            del d["record_hand_path"]
         return d
 
 
