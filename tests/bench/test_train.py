@@ -67,7 +67,7 @@ def toy_policy_config(**overrides) -> PolicyConfig:
 
 def quick_train_config(**overrides) -> TrainConfig:
     """A tiny model learns fast with a high learning rate; warmup is 10% of the steps."""
-    values = dict(steps=200, batch_size=64, learning_rate=3e-3, log_every=20, num_threads=2)
+    values = dict(steps=200, batch_size=64, learning_rate=3e-3, log_every=20, num_threads=1)
     values.update(overrides)
     values.setdefault("warmup_steps", values["steps"] // 10)
     return TrainConfig(**values)
@@ -294,7 +294,11 @@ def test_dataset_that_does_not_fit_the_policy_raises(tmp_path):
 
 
 def test_thread_count_is_restored(tmp_path):
-    before = torch.get_num_threads()
-    train(toy_dataset(num_episodes=2, length=5), toy_policy_config(),
-          quick_train_config(steps=2, num_threads=1), tmp_path, progress=False)
-    assert torch.get_num_threads() == before
+    outer = torch.get_num_threads()
+    torch.set_num_threads(2)  # not the 1 the training asks for (the suite runs with 1 thread a process)
+    try:
+        train(toy_dataset(num_episodes=2, length=5), toy_policy_config(),
+              quick_train_config(steps=2, num_threads=1), tmp_path, progress=False)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(outer)
