@@ -20,7 +20,7 @@ lint: setup
 	$(BIN)/ruff check src tests benchmarks
 
 unit: setup
-	$(BIN)/python -m pytest -q --durations=15
+	$(BIN)/python -m pytest -q --durations=15 -n auto --dist loadfile --no-loadscope-reorder
 
 test: lint unit  ## setup, lint, then the whole test suite
 

@@ -1,9 +1,67 @@
-"""Shared fixtures: analytic flows with known answers."""
+"""Shared fixtures (analytic flows with known answers) and how the suite shares the machine.
+
+``make test`` runs the suite on one pytest-xdist worker per core with ``--dist loadfile``: each test file
+runs whole, in order, on one worker, so a module-scoped fixture (a smoke run, a trained checkpoint, a Ray
+instance) is built once and the tests that read it in turn still see it in file order. On the workers the
+files are handed out longest first (:data:`FILE_COST_S`), so no long file starts last while the other
+worker idles.
+"""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
+
+# One BLAS / OpenMP thread per process: the workers already fill the cores, and a second thread each only
+# makes them take turns (a test that needs more threads sets them itself). Set before any test module
+# imports torch or NumPy's BLAS; child processes (CLI runs, Ray and worker processes) inherit it.
+for _variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_variable, "1")
+
+FILE_COST_S: dict[str, float] = {
+    "tests/bench/test_envs_metaworld_env.py": 140.0,
+    "tests/bench/test_ray_runner.py": 120.0,
+    "tests/test_cli.py": 70.0,
+    "tests/bench/test_resume.py": 40.0,
+    "tests/bench/test_report.py": 40.0,
+    "tests/bench/test_processes.py": 30.0,
+    "tests/bench/test_reproducibility.py": 25.0,
+    "tests/bench/test_data.py": 20.0,
+    "tests/bench/test_process_batch.py": 15.0,
+    "tests/test_packaging.py": 15.0,
+    "tests/bench/test_hindsight.py": 12.0,
+    "tests/bench/test_envs_batch.py": 10.0,
+    "tests/bench/test_reaction.py": 10.0,
+    "tests/bench/test_provenance.py": 8.0,
+    "tests/bench/test_frontier.py": 6.0,
+    "tests/bench/test_peers.py": 6.0,
+    "tests/bench/test_envs_perturbations.py": 5.0,
+    "tests/bench/test_calibrate.py": 4.0,
+}
+"""Rough seconds of pytest per test file (quiet, one core), for the order in which xdist hands files out.
+
+Only the order depends on it, never which tests run or what they assert; a file not listed counts as
+``DEFAULT_FILE_COST_S``, so a new slow file only starts later than it could.
+"""
+
+DEFAULT_FILE_COST_S = 1.0
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """On an xdist worker, put the files longest first (each file's tests keep their order)."""
+    if not hasattr(config, "workerinput"):
+        return  # a plain run keeps pytest's order
+    first_seen: dict[str, int] = {}
+    for item in items:
+        first_seen.setdefault(item.nodeid.split("::")[0], len(first_seen))
+
+    def key(item: pytest.Item) -> tuple[float, int]:
+        path = item.nodeid.split("::")[0]
+        return -FILE_COST_S.get(path, DEFAULT_FILE_COST_S), first_seen[path]
+
+    items.sort(key=key)  # stable: the tests of a file stay in their order
 
 
 @pytest.fixture
