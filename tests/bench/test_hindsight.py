@@ -10,6 +10,7 @@ import pytest
 import dvac
 from dvac.bench.envs import EnvConfig, expert_policy, make_env
 from dvac.execution.oracle import HindsightConfig, HindsightOracle, best_candidate
+from execution.line_env import LineEnv
 
 
 def _same(a, b) -> bool:
@@ -91,33 +92,6 @@ def test_a_snapshot_refuses_another_task_and_survives_the_live_episode():
 
 
 # --------------------------------------------------------------------------------------- the oracle
-class LineEnv:
-    """1-D toy env: position p += a[0] each step, reward = p, never succeeds unless p >= goal; snapshots."""
-
-    def __init__(self, goal=np.inf, max_steps=64):
-        self.p, self.t, self.goal, self.max_steps = 0.0, 0, goal, max_steps
-        self.episode_seed = 5
-
-    @property
-    def elapsed_steps(self):
-        return self.t
-
-    def get_state(self):
-        return (self.p, self.t)
-
-    def set_state(self, state):
-        self.p, self.t = state
-
-    def step(self, action):
-        self.p += float(action[0])
-        self.t += 1
-        success = self.p >= self.goal
-        return np.array([self.p, float(self.t)]), self.p, success, self.t >= self.max_steps, {"success": success}
-
-    def close(self):
-        pass
-
-
 class StepPlan:
     """The chunk planned at step 0 is ``first`` (H = 16); every later plan is ``later``; records its noise."""
 

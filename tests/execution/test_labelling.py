@@ -10,32 +10,7 @@ from dvac.execution import BuildContext, Simulator, parse_method
 from dvac.execution.features import FEATURE_NAMES
 from dvac.execution.labelling import LabellingOracle, labelling_registered
 from dvac.execution.oracle import HindsightConfig, HindsightOracle
-
-
-class LineEnv:
-    """1-D toy env: p += a[0]; reward p; success once p >= goal; snapshots (p, t)."""
-
-    def __init__(self, goal=6.0, max_steps=64):
-        self.p, self.t, self.goal, self.max_steps, self.episode_seed = 0.0, 0, goal, max_steps, 5
-
-    @property
-    def elapsed_steps(self):
-        return self.t
-
-    def get_state(self):
-        return (self.p, self.t)
-
-    def set_state(self, state):
-        self.p, self.t = state
-
-    def step(self, action):
-        self.p += float(action[0])
-        self.t += 1
-        success = self.p >= self.goal
-        return np.array([self.p, float(self.t)]), self.p, success, self.t >= self.max_steps, {"success": success}
-
-    def close(self):
-        pass
+from execution.line_env import LineEnv
 
 
 class Plan2D:
@@ -55,9 +30,9 @@ class Plan2D:
 
 
 def _drive(cls, steps=24, **kwargs):
-    live = LineEnv()
+    live = LineEnv(goal=6.0)
     ex = cls(Plan2D(), HindsightConfig(horizon=16, continuation=4), state_of=lambda env: live.get_state(),
-             make_env=LineEnv, noise_for=lambda seed, step: np.zeros((16, 2)), record=True, **kwargs)
+             make_env=lambda: LineEnv(goal=6.0), noise_for=lambda seed, step: np.zeros((16, 2)), record=True, **kwargs)
     obs = np.array([[0.0, 0.0]])
     for _ in range(steps):
         batch = {"observation": obs, "prev_observation": obs, "noise": np.zeros((1, 16, 2))}
@@ -101,7 +76,7 @@ def test_labelling_family_names_and_needs():
         assert parse_method("oracle-label-h16-c2").config == parse_method("oracle-hindsight-h16-c2").config
         with pytest.raises(ValueError, match="simulator"):
             family.build(spec.config, Plan2D(), BuildContext(num_envs=1))
-        sim = Simulator(state_of=lambda e: None, make_env=LineEnv, noise_for=lambda s, t: np.zeros((16, 2)))
+        sim = Simulator(state_of=lambda e: None, make_env=lambda: LineEnv(goal=6.0), noise_for=lambda s, t: np.zeros((16, 2)))
         assert isinstance(family.build(spec.config, Plan2D(), BuildContext(num_envs=1, simulator=sim)), LabellingOracle)
     with pytest.raises(ValueError, match="unknown method"):  # outside the block: the built-in families only
         parse_method("oracle-label")

@@ -29,7 +29,7 @@ from .._array import to_numpy
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, Plan
 from .context import ORACLE, BuildContext, Needs
 from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker
-from .oracle import HindsightConfig, HindsightFamily, HindsightOracle
+from .oracle import HindsightConfig, HindsightFamily, HindsightOracle, build_with_simulator
 
 __all__ = ["LabellingOracle", "LabellingFamily", "previous_remainders", "labelling_registered"]
 
@@ -114,13 +114,7 @@ class LabellingFamily:
         return self._hindsight.needs(config)
 
     def build(self, config: HindsightConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
-        sim = context.simulator
-        if sim is None:
-            raise ValueError(f"method {self.name(config)!r} needs BuildContext.simulator (snapshots and look-ahead "
-                             "rollouts; the benchmark's run_unit supplies it), got none")
-        return LabellingOracle(policy, config, state_of=sim.state_of, make_env=sim.make_env, noise_for=sim.noise_for,
-                               lookahead_policy=sim.lookahead_policy, task_index=sim.task_index,
-                               num_envs=context.num_envs, record=context.record)
+        return build_with_simulator(LabellingOracle, self.name(config), config, policy, context)
 
 
 @contextmanager

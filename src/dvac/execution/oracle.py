@@ -225,13 +225,20 @@ class HindsightFamily:
         return Needs(simulator=True, max_seeds=config.max_seeds)
 
     def build(self, config: HindsightConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
-        sim = context.simulator
-        if sim is None:
-            raise ValueError(f"method {self.name(config)!r} needs BuildContext.simulator (snapshots and look-ahead "
-                             "rollouts; the benchmark's run_unit supplies it), got none")
-        return HindsightOracle(policy, config, state_of=sim.state_of, make_env=sim.make_env, noise_for=sim.noise_for,
-                               lookahead_policy=sim.lookahead_policy, task_index=sim.task_index,
-                               num_envs=context.num_envs, record=context.record)
+        return build_with_simulator(HindsightOracle, self.name(config), config, policy, context)
+
+
+def build_with_simulator(oracle_class: type[HindsightOracle], name: str, config: HindsightConfig, policy: ChunkPolicy,
+                         context: BuildContext) -> HindsightOracle:
+    """``oracle_class(policy, config, ...)`` wired to the context's simulator (snapshots, look-ahead envs, the
+    rollout's noise); raises naming ``name`` where the context has none."""
+    sim = context.simulator
+    if sim is None:
+        raise ValueError(f"method {name!r} needs BuildContext.simulator (snapshots and look-ahead "
+                         "rollouts; the benchmark's run_unit supplies it), got none")
+    return oracle_class(policy, config, state_of=sim.state_of, make_env=sim.make_env, noise_for=sim.noise_for,
+                        lookahead_policy=sim.lookahead_policy, task_index=sim.task_index,
+                        num_envs=context.num_envs, record=context.record)
 
 
 def best_candidate(candidates: Sequence[int], success_step: Sequence[int | None], reward: Sequence[float]) -> int:
