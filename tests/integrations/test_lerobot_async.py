@@ -83,7 +83,6 @@ def test_the_async_server_serves_a_dvac_type_with_the_trusted_prefix_and_forced_
     )
     from lerobot.transport import services_pb2, services_pb2_grpc
     from lerobot.transport.utils import send_bytes_in_chunks
-
     from lerobot_policy_dvac.async_server import start
 
     robot = FakeRobot()
@@ -144,9 +143,11 @@ def test_the_async_server_serves_a_dvac_type_with_the_trusted_prefix_and_forced_
 def test_the_server_refuses_a_dvac_type_on_an_upstream_checkpoint_naming_the_fix(checkpoints, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     from lerobot.async_inference.configs import PolicyServerConfig
-    from lerobot.async_inference.helpers import RemotePolicyConfig, map_robot_keys_to_lerobot_features
+    from lerobot.async_inference.helpers import (
+        RemotePolicyConfig,
+        map_robot_keys_to_lerobot_features,
+    )
     from lerobot.transport import services_pb2
-
     from lerobot_policy_dvac.async_server import DVACPolicyServer
 
     servicer = DVACPolicyServer(PolicyServerConfig(host="127.0.0.1", port=free_port()))
