@@ -302,6 +302,25 @@ def _bench(cmd: Bench) -> None:
     print(_table(summary))
 
 
+@dataclass(frozen=True)
+class ImportLerobot:
+    """Join a lerobot-eval run's DVAC decisions (--policy.dvac_trace_dir) to its eval_info.json: a trace for analyze/calibrate."""
+
+    decisions_dir: _positional(Path)
+    """The --policy.dvac_trace_dir of the lerobot-eval run (decisions.jsonl, lerobot_trace.json)."""
+    eval_info: _positional(Path)
+    """That run's --output_dir/eval_info.json (per-task successes, in LeRobot's episode order)."""
+    out: Path | None = None
+    """The trace directory to write (default: DECISIONS_DIR/trace)."""
+
+
+def _import_lerobot(cmd: ImportLerobot) -> None:
+    from .integrations.lerobot_trace import import_lerobot_eval
+
+    out = import_lerobot_eval(cmd.decisions_dir, cmd.eval_info, cmd.out)
+    print(f"[dvac] trace: {out} (dvac analyze {out} / dvac calibrate {out} --target-exec-len K)")
+
+
 def _analyze(cmd: Analyze) -> None:
     from .bench.analysis import analyze
 
@@ -335,6 +354,7 @@ def _report(cmd: Report) -> None:
 COMMANDS: dict[str, tuple[type, Any]] = {
     "collect": (Collect, _collect), "train": (Train, _train), "eval": (Eval, _eval), "bench": (Bench, _bench),
     "analyze": (Analyze, _analyze), "report": (Report, _report), "calibrate": (Calibrate, _calibrate),
+    "import-lerobot": (ImportLerobot, _import_lerobot),
 }
 """Subcommand name -> (its arguments' dataclass, the function that runs it)."""
 

@@ -268,11 +268,33 @@ def calls_logged(log: str) -> list[list[int]]:
     return [json.loads(m) for m in re.findall(r"policy calls per environment over the last rollout: (\[[^\]]*\])", log)]
 
 
-def test_lerobot_eval_runs_the_installed_plugin_by_policy_path_with_dvac_active(checkpoints, tmp_path):
-    info, log = lerobot_eval(checkpoints, tmp_path / "out", f"--policy.path={checkpoints['dvac']}", installed=True)
+def test_lerobot_eval_runs_the_installed_plugin_by_policy_path_with_dvac_active_and_its_trace_imports(
+        checkpoints, tmp_path):
+    from dvac.bench.analysis import analyze, load_run
+    from dvac.bench.analysis.calibrate import calibrate
+    from dvac.integrations.lerobot_trace import import_lerobot_eval
+
+    decisions = tmp_path / "decisions"
+    info, log = lerobot_eval(checkpoints, tmp_path / "out", f"--policy.path={checkpoints['dvac']}",
+                             f"--policy.dvac_trace_dir={decisions}", installed=True)
     assert info["overall"]["n_episodes"] == 2 * B
     logged = calls_logged(log)
     assert logged and logged[0] != FIXED_CALLS and all(0 < c < STEPS for c in logged[0]), log[-3000:]
+
+    # the decisions (success unknown to the policy) joined to lerobot-eval's own per-episode successes
+    trace = import_lerobot_eval(decisions, tmp_path / "out" / "eval_info.json")
+    run = load_run(trace)
+    (unit,) = run.units
+    assert unit.method == "dvac_smolvla" and len(run.episodes[unit]) == 2 * B
+    episodes_ = sorted(run.episodes[unit], key=lambda e: e.seed)
+    assert [e.success for e in episodes_] == episodes(info)["successes"]  # LeRobot's successes, in its order
+    assert [e.policy_calls for e in episodes_[:B]] == logged[0]  # the first rollout's calls, as the policy logged
+    assert all(e.steps == STEPS and e.nfe == 10 * e.policy_calls for e in episodes_)
+    consistency = analyze(trace, write=False)["online_consistency"]
+    assert consistency[0]["matching_calls"] == consistency[0]["calls"] == sum(e.policy_calls for e in episodes_)
+    assert 1 <= calibrate(run, target_exec_len=4, mode="tau").chosen.mean_n_exec <= tiny.CHUNK
+    with pytest.raises(ValueError, match="already holds episodes"):
+        import_lerobot_eval(decisions, tmp_path / "out" / "eval_info.json")
 
 
 def test_lerobot_eval_by_type_and_discover_path_with_forced_n_exec_equals_vanilla(checkpoints, tmp_path):

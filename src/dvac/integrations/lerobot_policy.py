@@ -393,9 +393,14 @@ class DVACConfigFields:
     """The fewest actions executed per policy call (>= 1; under RTC at least the inference delay + 1)."""
     dvac_n_max: int | None = None
     """The most actions executed per policy call; None: the chunk size H (n_action_steps is not a bound)."""
+    dvac_trace_dir: str | None = None
+    """Log every DVAC decision of ``select_action`` to this directory (one run per directory), success
+    unknown; ``dvac import-lerobot DIR EVAL_INFO`` joins it to lerobot-eval's results (dvac.integrations.lerobot_trace)."""
 
     def dvac_rule(self) -> DVACConfig:
         """The :class:`dvac.DVACConfig` of these fields (ValueError naming the ``dvac_*`` field if one is bad)."""
+        if self.dvac_trace_dir is not None and (not isinstance(self.dvac_trace_dir, str) or not self.dvac_trace_dir):
+            raise ValueError(f"policy.dvac_trace_dir must be a directory path or None, got {self.dvac_trace_dir!r}")
         try:
             return DVACConfig(alpha=self.dvac_alpha, tau=self.dvac_tau, tail=self.dvac_tail,
                               window=self.dvac_window, n_min=self.dvac_n_min, n_max=self.dvac_n_max)
@@ -422,7 +427,14 @@ class DVACPolicyMixin:
         driver = self.__dict__.get("_dvac_driver")
         if driver is None:
             # Kept out of nn.Module's registry (it wraps this very module): the state dict stays upstream's.
-            driver = DVACLeRobotPolicy(_Upstream(self, self._dvac_upstream()), rule=self.config.dvac_rule())
+            rule, log = self.config.dvac_rule(), None
+            if self.config.dvac_trace_dir is not None:
+                from .lerobot_trace import DecisionLog
+
+                log = DecisionLog(self.config.dvac_trace_dir, policy_type=str(getattr(self.config, "type", "dvac")),
+                                  rule=rule, config={"chunk_size": int(getattr(self.config, "chunk_size", 0) or 0),
+                                                     "n_action_steps": int(getattr(self.config, "n_action_steps", 0) or 0)})
+            driver = DVACLeRobotPolicy(_Upstream(self, self._dvac_upstream()), rule=rule, recorder=log)
             self.__dict__["_dvac_driver"] = driver
         return driver
 
@@ -449,6 +461,8 @@ class DVACPolicyMixin:
             logging.getLogger("dvac.lerobot").info(
                 "DVAC %s: policy calls per environment over the last rollout: %s",
                 getattr(self.config, "type", type(self).__name__), np.asarray(calls).tolist())
+        if hasattr(driver.recorder, "end_rollout"):
+            driver.recorder.end_rollout()  # LeRobot's rollout() starts with reset(): the previous rollout ended
         driver.reset()
 
     @classmethod
