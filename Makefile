@@ -50,10 +50,10 @@ $(LEROBOT_STAMP): pyproject.toml $(LEROBOT_PLUGIN)/pyproject.toml Makefile
 	$(LEROBOT_VENV)/bin/python -m pip check
 	touch $(LEROBOT_STAMP)
 
-test-lerobot: $(LEROBOT_STAMP)  ## tiny real pi0 / pi0.5 / SmolVLA / DiffusionPolicy under DVAC, lerobot-eval, RTC, offline (CPU)
+test-lerobot: $(LEROBOT_STAMP)  ## tiny real pi0 / pi0.5 / SmolVLA / DiffusionPolicy under DVAC, lerobot-eval, RTC, async server, offline (CPU)
 	HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 OMP_NUM_THREADS=1 $(LEROBOT_VENV)/bin/python -m pytest -q \
 		tests/integrations/test_lerobot_real.py tests/integrations/test_lerobot_plugin.py \
-		tests/integrations/test_lerobot.py tests/integrations/test_docs.py
+		tests/integrations/test_lerobot_async.py tests/integrations/test_lerobot.py tests/integrations/test_docs.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
