@@ -127,7 +127,7 @@ class DecisionLog:
         executor.on_decision = on_decision
         self._executor = executor
         if not self._exit_hook:
-            atexit.register(self.end_rollout)  # lerobot-eval never resets the policy after its last rollout
+            atexit.register(self._at_exit)  # lerobot-eval never resets the policy after its last rollout
             self._exit_hook = True
         return executor
 
@@ -145,6 +145,10 @@ class DecisionLog:
             "adopted": bool(record.adopted), "offset": int(record.offset), "nfe": nfe, "latency_s": self._latency,
         }])
         self._decisions += 1
+
+    def _at_exit(self) -> None:
+        if self.directory.is_dir():  # a directory removed meanwhile (a test's) is not recreated
+            self.end_rollout()
 
     def end_rollout(self) -> None:
         """Close the current rollout (no-op when it made no decision): log each environment's step count."""
