@@ -165,3 +165,18 @@ def test_the_server_refuses_a_dvac_type_on_an_upstream_checkpoint_naming_the_fix
         servicer.SendPolicyInstructions(instructions("dvac_smolvla", checkpoints["smolvla"]), Context())
     with pytest.raises(ValueError, match=r"policy_type='no_such_policy' is not served; served types: \[.*'dvac_pi05'"):
         servicer.SendPolicyInstructions(instructions("no_such_policy", checkpoints["smolvla"]), Context())
+
+
+def test_the_entry_point_mirrors_lerobots_server_flags(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(repo / "plugins" / "lerobot_policy_dvac" / "src"),
+                                                         str(repo / "src")])}
+    done = subprocess.run([sys.executable, "-m", "lerobot_policy_dvac.async_server", "--help"], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert all(flag in done.stdout for flag in ("--host", "--port", "--fps", "--inference_latency", "--obs_queue_timeout"))

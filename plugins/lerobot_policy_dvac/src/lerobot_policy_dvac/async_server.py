@@ -27,8 +27,7 @@ threshold asks more often; the server then skips observations too close to the l
 (LeRobot's own ``observations_similar`` filter), as for any policy.
 """
 
-from __future__ import annotations
-
+# No ``from __future__ import annotations``: draccus reads serve()'s annotation as a class, not a string.
 import logging
 import pickle  # nosec: the upstream server's own wire format
 from dataclasses import asdict
