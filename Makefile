@@ -19,8 +19,13 @@ $(STAMP): pyproject.toml constraints.txt
 lint: setup
 	$(BIN)/ruff check src tests benchmarks
 
+# One xdist worker per core plus one: several tests mostly wait (subprocesses, Ray start-up, kill-and-resume),
+# and the extra worker runs CPU-bound files meanwhile (2 cores: 448 s with 3 workers quiet; 490 s with 2 beside
+# a light load, so the comparison is rough).
+TEST_WORKERS ?= $(shell $(PYTHON) -c 'import os; print(len(os.sched_getaffinity(0)) + 1 if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1) + 1)')
+
 unit: setup
-	$(BIN)/python -m pytest -q --durations=15 -n auto --dist loadfile --no-loadscope-reorder
+	$(BIN)/python -m pytest -q --durations=15 -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 
 test: lint unit  ## setup, lint, then the whole test suite
 
