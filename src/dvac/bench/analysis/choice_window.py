@@ -140,6 +140,18 @@ def _summary(values: np.ndarray, resamples: int, seed: int) -> dict[str, Any]:
     return {"mean": float(values.mean()) if values.size else None, "ci95": _ci(values, resamples, seed)}
 
 
+def _window_means(ep: Any, window: tuple[int, int]) -> tuple[float, float, float, float] | None:
+    """An episode's mean V_total and N_exec at calls spanning ``window`` and at the other calls (v_in, v_out,
+    n_in, n_out); None unless it has calls on both sides."""
+    if not len(ep.call_steps):
+        return None
+    inside = spans_window(ep.call_steps, ep.chunk_size, window)
+    if inside.all() or not inside.any():
+        return None
+    return (float(ep.v_total[inside].mean()), float(ep.v_total[~inside].mean()),
+            float(ep.n_exec[inside].mean()), float(ep.n_exec[~inside].mean()))
+
+
 def window_contrast(episodes: Sequence[Any], windows: Mapping[int, tuple[int, int] | None], *,
                     resamples: int = _RESAMPLES, seed: int = 0) -> list[dict[str, Any]]:
     """Per method (first-seen order): V_total and N_exec at calls spanning the window vs the other calls.
@@ -160,13 +172,9 @@ def window_contrast(episodes: Sequence[Any], windows: Mapping[int, tuple[int, in
     for ep in episodes:
         rows = per_method.setdefault(ep.method, [])
         window = windows.get(int(ep.seed))
-        if window is None or not len(ep.call_steps):
-            continue
-        inside = spans_window(ep.call_steps, ep.chunk_size, window)
-        if inside.all() or not inside.any():
-            continue
-        rows.append((float(ep.v_total[inside].mean()), float(ep.v_total[~inside].mean()),
-                     float(ep.n_exec[inside].mean()), float(ep.n_exec[~inside].mean())))
+        means = None if window is None else _window_means(ep, window)
+        if means is not None:
+            rows.append(means)
     out = []
     for method, rows in per_method.items():
         a = np.asarray(rows, dtype=np.float64).reshape(-1, 4)
@@ -193,14 +201,6 @@ def step_matched_contrast(episodes_a: Sequence[Any], episodes_b: Sequence[Any],
     ``v_outside_a/_b`` (means over layouts) and ``v_inside_diff``, ``v_outside_diff``, ``n_exec_inside_diff``
     (``{mean, ci95}``, A - B).
     """
-    def means(ep: Any, window: tuple[int, int]) -> tuple[float, float, float] | None:
-        if not len(ep.call_steps):
-            return None
-        inside = spans_window(ep.call_steps, ep.chunk_size, window)
-        if inside.all() or not inside.any():
-            return None
-        return float(ep.v_total[inside].mean()), float(ep.v_total[~inside].mean()), float(ep.n_exec[inside].mean())
-
     b_by = {(ep.method, int(ep.seed)): ep for ep in episodes_b}
     per_method: dict[str, list[tuple[float, ...]]] = {}
     for ep in episodes_a:
@@ -211,22 +211,22 @@ def step_matched_contrast(episodes_a: Sequence[Any], episodes_b: Sequence[Any],
         window = windows.get(int(ep.seed))
         if window is None:
             continue
-        ma, mb = means(ep, window), means(other, window)
+        ma, mb = _window_means(ep, window), _window_means(other, window)
         if ma is None or mb is None:
             continue
         rows.append((*ma, *mb))
     out = []
     for method, rows in per_method.items():
-        a = np.asarray(rows, dtype=np.float64).reshape(-1, 6)
+        a = np.asarray(rows, dtype=np.float64).reshape(-1, 8)  # A's four means, then B's
         out.append({
             "method": method, "layouts": int(a.shape[0]),
             "v_inside_a": float(a[:, 0].mean()) if a.size else None,
-            "v_inside_b": float(a[:, 3].mean()) if a.size else None,
+            "v_inside_b": float(a[:, 4].mean()) if a.size else None,
             "v_outside_a": float(a[:, 1].mean()) if a.size else None,
-            "v_outside_b": float(a[:, 4].mean()) if a.size else None,
-            "v_inside_diff": _summary(a[:, 0] - a[:, 3], resamples, seed),
-            "v_outside_diff": _summary(a[:, 1] - a[:, 4], resamples, seed),
-            "n_exec_inside_diff": _summary(a[:, 2] - a[:, 5], resamples, seed),
+            "v_outside_b": float(a[:, 5].mean()) if a.size else None,
+            "v_inside_diff": _summary(a[:, 0] - a[:, 4], resamples, seed),
+            "v_outside_diff": _summary(a[:, 1] - a[:, 5], resamples, seed),
+            "n_exec_inside_diff": _summary(a[:, 2] - a[:, 6], resamples, seed),
         })
     return out
 
