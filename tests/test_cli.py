@@ -182,7 +182,7 @@ def test_help_shows_the_choices_and_no_placeholder_defaults(helptext):
     from dvac.cli import TRAIN_PRESET_NAMES
 
     bench = helptext(["bench"])
-    assert "--preset {" + ",".join(PRESETS) + "}" in bench
+    assert "--preset {" + ",".join(PRESETS) + "}" in bench.replace(", ", ",")  # a long choice list wraps
     assert "--progress, --no-progress" in bench and "--no-no-progress" not in bench
     assert "(default: runs/PRESET)" in bench and "runs/PRESET). (default: None)" not in bench
     for flag in ("--run-dir", "--workers", "--episodes"):

@@ -367,6 +367,28 @@ def _calibrate(cmd: Calibrate) -> None:
     print(f"[dvac] config: {out} (dvac.DVACConfig(**json.load(open(path))))")
 
 
+@dataclass(frozen=True)
+class CompareTrainings:
+    """A multimodal run beside its unimodal control: success, calls, frontier and null gaps, the choice window."""
+
+    multimodal: _positional(Path)
+    """The run trained on K > 1 expert modes (dvac bench --preset multimodal)."""
+    control: _positional(Path)
+    """Its unimodal control: the same cases, recipe, methods and layouts with K = 1 (--preset multimodal-control)."""
+    out: Path | None = None
+    """Where training_pair.json, .md and .html go (default: MULTIMODAL/training_pair)."""
+    resamples: int = 2000
+    """Bootstrap resamples of every CI."""
+
+
+def _compare_trainings(cmd: CompareTrainings) -> None:
+    from .bench.report.training_pair_blocks import write_training_pair
+
+    require_int("resamples", cmd.resamples, low=1)
+    for path in write_training_pair(cmd.multimodal, cmd.control, cmd.out, resamples=cmd.resamples):
+        print(f"[dvac] training pair: {path}")
+
+
 def _report(cmd: Report) -> None:
     from .bench.report import build_report
 
@@ -386,6 +408,7 @@ COMMANDS: dict[str, tuple[type, Any]] = {
     "collect": (Collect, _collect), "train": (Train, _train), "eval": (Eval, _eval), "bench": (Bench, _bench),
     "analyze": (Analyze, _analyze), "report": (Report, _report), "calibrate": (Calibrate, _calibrate),
     "fit-gate": (FitGate, _fit_gate), "import-lerobot": (ImportLerobot, _import_lerobot),
+    "compare-trainings": (CompareTrainings, _compare_trainings),
 }
 """Subcommand name -> (its arguments' dataclass, the function that runs it)."""
 

@@ -149,7 +149,7 @@ def test_only_the_multimodal_presets_record_the_hand_path(tmp_path):
     from dvac.bench.pipeline import evaluation_units
     from dvac.bench.presets import get_preset
 
-    for name, expected in (("quick", None), ("multimodal", True), ("multimodal-control", True)):
+    for name, expected in (("quick", None), ("multimodal", True), ("multimodal-k3", True), ("multimodal-control", True)):
         preset = get_preset(name)
         checkpoints = {(task, seed): tmp_path / task for task in preset.tasks for seed in preset.train_seeds}
         units = evaluation_units(preset, tmp_path / name, checkpoints)

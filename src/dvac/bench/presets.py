@@ -281,6 +281,7 @@ PRESETS: dict[str, BenchPreset] = {
     # evaluation layouts, each in its own run directory (a case is (task, condition, train seed), so the two
     # trainings of one case cannot share a run); pair them by method and layout seed (README).
     "multimodal": _multimodal("multimodal", 2),
+    "multimodal-k3": _multimodal("multimodal-k3", 3),
     "multimodal-control": _multimodal("multimodal-control", 1),
     # Hours: MT10 plus harder tasks, clean and perturbed, a multi-task policy, 3 training seeds.
     "full": BenchPreset(

@@ -22,7 +22,7 @@ Pure functions on arrays and :class:`~dvac.bench.analysis.run.Episode` objects, 
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,12 +35,15 @@ __all__ = [
     "TEMPLATES_DIR",
     "ModeTemplates",
     "cached_templates",
+    "case_layout",
     "choice_window_summary",
     "count_mode_switches",
+    "layout_seed",
     "mode_templates",
     "run_num_modes",
     "spans_window",
     "step_matched_contrast",
+    "store_templates",
     "window_contrast",
 ]
 
@@ -190,25 +193,36 @@ def window_contrast(episodes: Sequence[Any], windows: Mapping[int, tuple[int, in
     return out
 
 
+def layout_seed(ep: Any) -> int:
+    """An episode's layout within one case: its layout seed."""
+    return int(ep.seed)
+
+
+def case_layout(ep: Any) -> tuple[str, str, int, int]:
+    """An episode's layout across cases: (task, condition, training seed, layout seed)."""
+    return (str(ep.task), str(ep.condition), int(ep.train_seed), int(ep.seed))
+
+
 def step_matched_contrast(episodes_a: Sequence[Any], episodes_b: Sequence[Any],
-                          windows: Mapping[int, tuple[int, int] | None], *, resamples: int = _RESAMPLES,
-                          seed: int = 0) -> list[dict[str, Any]]:
+                          windows: Mapping[Hashable, tuple[int, int] | None], *, resamples: int = _RESAMPLES,
+                          seed: int = 0, layout: Callable[[Any], Hashable] = layout_seed) -> list[dict[str, Any]]:
     """Per method present in both: mean V_total (and N_exec) inside / outside the window, run A minus run B.
 
-    Episodes are paired by (method, layout seed); a layout counts where both episodes have calls inside and
+    Episodes are paired by (method, layout); a layout counts where both episodes have calls inside and
     outside its window. The window is the same steps in both runs, so the difference compares V at the
-    same episode steps under the two trainings. Rows: ``method``, ``layouts``, ``v_inside_a/_b``,
-    ``v_outside_a/_b`` (means over layouts) and ``v_inside_diff``, ``v_outside_diff``, ``n_exec_inside_diff``
-    (``{mean, ci95}``, A - B).
+    same episode steps under the two trainings. ``layout(ep)`` keys ``windows`` and the pairing: the layout
+    seed within one case (default), :func:`case_layout` to pool several cases (each case's layouts its own).
+    Rows: ``method``, ``layouts``, ``v_inside_a/_b``, ``v_outside_a/_b`` (means over layouts) and
+    ``v_inside_diff``, ``v_outside_diff``, ``n_exec_inside_diff`` (``{mean, ci95}``, A - B).
     """
-    b_by = {(ep.method, int(ep.seed)): ep for ep in episodes_b}
+    b_by = {(ep.method, layout(ep)): ep for ep in episodes_b}
     per_method: dict[str, list[tuple[float, ...]]] = {}
     for ep in episodes_a:
-        other = b_by.get((ep.method, int(ep.seed)))
+        other = b_by.get((ep.method, layout(ep)))
         if other is None:
             continue
         rows = per_method.setdefault(ep.method, [])
-        window = windows.get(int(ep.seed))
+        window = windows.get(layout(ep))
         if window is None:
             continue
         ma, mb = _window_means(ep, window), _window_means(other, window)
@@ -282,25 +296,40 @@ def run_num_modes(run: Any) -> int:
     return int((run.config or {}).get("demo_modes", 1) or 1)
 
 
+def _templates_request(task: str, seeds: Sequence[int], num_modes: int, max_episode_steps: int) -> dict[str, Any]:
+    """What a task's cached templates were made for: task, K, step limit, seeds and the detour's parameters."""
+    from dvac.bench.envs.modes import DETOUR_OFFSET_M, MAX_DETOUR_STEPS, VIA_TOLERANCE_M
+    from dvac.records import canonical_json
+
+    return canonical_json({"task": task, "num_modes": int(num_modes), "max_episode_steps": int(max_episode_steps),
+                           "seeds": sorted(int(s) for s in seeds),
+                           "detour": {"offset_m": DETOUR_OFFSET_M, "via_tolerance_m": VIA_TOLERANCE_M,
+                                      "max_detour_steps": MAX_DETOUR_STEPS}})
+
+
+def store_templates(run_dir: Any, task: str, templates: Sequence[ModeTemplates], num_modes: int,
+                    max_episode_steps: int) -> None:
+    """Write ``templates`` (one per layout seed) as the run's cache of ``task`` (atomically)."""
+    from pathlib import Path
+
+    from dvac.records import atomic_write_json
+
+    request = _templates_request(task, [t.seed for t in templates], num_modes, max_episode_steps)
+    atomic_write_json(Path(run_dir) / TEMPLATES_DIR / f"{task}.json",
+                      {"request": request, "templates": [t.to_dict() for t in templates]})
+
+
 def cached_templates(run_dir: Any, task: str, seeds: Sequence[int], num_modes: int,
                      max_episode_steps: int) -> dict[int, ModeTemplates]:
     """The mode templates of ``task`` on ``seeds``, read from the run's cache when it was made for the same
     request (task, K, step limit, seeds, the detour's parameters), else rolled out (:func:`mode_templates`) and
-    cached atomically."""
+    cached atomically (:func:`store_templates`)."""
+    import json
     from pathlib import Path
 
-    from dvac.records import atomic_write_json, canonical_json
-
     path = Path(run_dir) / TEMPLATES_DIR / f"{task}.json"
-    from dvac.bench.envs.modes import DETOUR_OFFSET_M, MAX_DETOUR_STEPS, VIA_TOLERANCE_M
-
-    request = canonical_json({"task": task, "num_modes": int(num_modes), "max_episode_steps": int(max_episode_steps),
-                              "seeds": sorted(int(s) for s in seeds),
-                              "detour": {"offset_m": DETOUR_OFFSET_M, "via_tolerance_m": VIA_TOLERANCE_M,
-                                         "max_detour_steps": MAX_DETOUR_STEPS}})
+    request = _templates_request(task, seeds, num_modes, max_episode_steps)
     if path.is_file():
-        import json
-
         try:
             stored = json.loads(path.read_text())
         except (OSError, ValueError):
@@ -308,7 +337,7 @@ def cached_templates(run_dir: Any, task: str, seeds: Sequence[int], num_modes: i
         if isinstance(stored, dict) and stored.get("request") == request:
             return {int(t["seed"]): ModeTemplates.from_dict(t) for t in stored["templates"]}
     templates = mode_templates(task, request["seeds"], num_modes, max_episode_steps)
-    atomic_write_json(path, {"request": request, "templates": [t.to_dict() for t in templates]})
+    store_templates(run_dir, task, templates, num_modes, max_episode_steps)
     return {t.seed: t for t in templates}
 
 
