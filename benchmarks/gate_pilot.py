@@ -70,11 +70,11 @@ def main() -> None:
 
     t0 = time.process_time()
     gate_path = write_gates(out / "label", out / "gates")[0]
-    family = register_gate(gate_path)
+    gate = register_gate(gate_path)
     stage("fit", t0)
 
     t0 = time.process_time()
-    methods = [*args.methods, *(f"gate-{family.sha8}-c{c:g}" for c in args.costs)]
+    methods = [*args.methods, *(gate.method_name(c) for c in args.costs)]
     seeds = tuple(evaluation_seeds(args.eval_episodes))
     eval_dir = out / "eval"
     eval_units = [WorkUnit(run_dir=str(eval_dir), checkpoint=str(ckpt), task=args.task, condition=args.condition,

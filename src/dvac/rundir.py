@@ -9,6 +9,7 @@ unit, its file and the format version mean one thing everywhere. NumPy-free (sta
       run.json                                      the plan: kind, preset, config, versions, planned units
       episodes/<task>__<condition>__<method>.jsonl  one finished episode per line (training seed 0)
       episodes/<task>__<condition>__<method>__s<N>.jsonl                        (training seed N >= 1)
+      gates/<sha256>.json                           the gate artifacts its gate-<sha8>-c<C> methods ran
       summary.json, analysis.json, report.md, report.html, figures/   (derived; rewritten by dvac report)
 
 A *unit* is (task, condition, method, training seed): one policy, one case, one strategy; its episodes
@@ -34,6 +35,7 @@ __all__ = [
     "FORMAT_VERSION",
     "RUN_FILE",
     "EPISODES_DIR",
+    "GATES_DIR",
     "SUMMARY_FILE",
     "ANALYSIS_FILE",
     "LOCK_FILE",
@@ -55,6 +57,8 @@ FORMAT_VERSION = 1
 """The run-directory format written and read (``run.json``'s ``format_version``)."""
 RUN_FILE = "run.json"
 EPISODES_DIR = "episodes"
+GATES_DIR = "gates"
+"""Copies of the gate artifacts a run's gate methods ran, each named by its SHA-256 (dvac.execution.gate_store)."""
 SUMMARY_FILE = "summary.json"
 ANALYSIS_FILE = "analysis.json"
 LOCK_FILE = ".lock"

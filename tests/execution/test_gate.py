@@ -14,6 +14,7 @@ from dvac.execution import BuildContext, Needs, parse_method, unregister
 from dvac.execution.features import FEATURE_NAMES
 from dvac.execution.gate import (
     GATE_FORMAT,
+    GateConfig,
     GateExecutor,
     GateFamily,
     GateModel,
@@ -103,7 +104,7 @@ def test_the_gate_reads_only_what_a_deployed_policy_has() -> None:
     params = set(inspect.signature(GateExecutor.__init__).parameters)
     assert params == {"self", "policy", "model", "cost", "num_envs", "record", "on_decision"}
     family = GateFamily(_model())
-    config = family.parse(f"gate-{family.sha8}-c0.5")
+    config = family.parse(_model().method_name(0.5))
     assert family.needs(config) == Needs()
     ex = family.build(config, StepVariance(lambda s: s % 4 == 0), BuildContext(num_envs=1))
     assert not any(hasattr(ex, name) for name in ("state_of", "make_env", "noise_for", "simulator"))
@@ -119,20 +120,28 @@ def test_the_gate_reads_only_what_a_deployed_policy_has() -> None:
 
 
 def test_register_gate_names_the_artifact_and_puts_it_in_the_strategy(tmp_path) -> None:
-    m = _model()
+    m = _model(coef=3.0)
     path = tmp_path / "gate.json"
     path.write_text(json.dumps(m.to_document()))
-    family = register_gate(path)
-    try:
-        spec = parse_method(f"gate-{m.sha256[:8]}-c0.25")
-        assert spec.name == f"gate-{m.sha256[:8]}-c0.25" and spec.role == "deployable"
-        strategy = spec.strategy(16)
-        assert strategy["artifact_sha256"] == m.sha256 and strategy["artifact"] == m.to_document()
-        with pytest.raises(ValueError, match="registered one"):
-            parse_method("gate-00000000-c0.5")
-        with pytest.raises(ValueError, match="long_n"):
-            spec.check_chunk_size(4)
-        assert isinstance(spec.family.build(spec.config, StepVariance(lambda s: False), BuildContext(num_envs=2)),
-                          GateExecutor)
-    finally:
-        unregister(family.kind)
+    name = f"gate-{m.sha256[:8]}-c0.25"
+    assert m.method_name(0.25) == name
+    spec = parse_method(name)  # the name parses by its syntax, before any artifact is loaded
+    assert spec.name == name and spec.role == "deployable" and spec.needs == Needs()
+    unloaded = parse_method("gate-00000000-c0.5")
+    with pytest.raises(ValueError, match="gate artifact 00000000 is not loaded"):
+        unloaded.strategy(16)
+    assert register_gate(path).sha256 == m.sha256
+    strategy = spec.strategy(16)
+    assert strategy["artifact_sha256"] == m.sha256 and strategy["artifact"] == m.to_document()
+    with pytest.raises(ValueError, match="long_n"):
+        spec.check_chunk_size(4)
+    assert isinstance(spec.family.build(spec.config, StepVariance(lambda s: False), BuildContext(num_envs=2)),
+                      GateExecutor)
+    with pytest.raises(ValueError, match="gate artifact 00000000 is not loaded"):
+        unloaded.check_chunk_size(16)
+    with pytest.raises(ValueError, match="sha8"):
+        GateConfig(sha8="ABCDEF12", cost=0.5)
+    with pytest.raises(ValueError, match="cost"):
+        parse_method(f"gate-{m.sha256[:8]}-c1.5")
+    with pytest.raises(ValueError, match="cannot be unregistered"):
+        unregister("gate")

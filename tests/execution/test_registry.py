@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from dvac.execution import (
+    ARTIFACT_FAMILIES,
     DEPLOYABLE,
     FAMILIES,
     FIXED,
@@ -167,7 +168,7 @@ def test_a_name_two_families_claim_is_refused_naming_both():
 def test_a_family_that_breaks_the_contract_is_refused(family, message):
     with pytest.raises(ValueError, match=re.escape(message)):
         register(family)
-    assert len(families()) == len(FAMILIES)
+    assert len(families()) == len(FAMILIES) + len(ARTIFACT_FAMILIES)
 
 
 def test_built_in_families_stay():

@@ -16,6 +16,7 @@ and ``reset(env_ids=None, seeds=None)``, so fixed horizons, DVAC and its peers s
     bid.py            BIDExecutor: bidirectional decoding, the sample most coherent with the old plan
     oracle.py         ShadowOracle (a shadow call every step) and HindsightOracle (simulated look-aheads):
                       headroom, not deployable
+    gate.py           GateExecutor: the learned gate, a fitted artifact (gate_store.py: found by content)
     context.py        what a family declares it needs (Needs) and what its build gets (BuildContext, Simulator)
     registry.py       the one list of families: method names (``fixed-8``, ``dvac-alpha2``, ``te-m0.01``)
                       <-> strategies, their roles and needs
@@ -41,6 +42,7 @@ from .multi_sample import SpreadExecutor
 from .oracle import HindsightOracle, ShadowOracle
 from .random_length import RandomLength
 from .registry import (
+    ARTIFACT_FAMILIES,
     FAMILIES,
     FixedConfig,
     MethodSpec,
@@ -57,6 +59,7 @@ from .registry import (
 from .speed import SpeedCut
 
 __all__ = [
+    "ARTIFACT_FAMILIES",
     "DEPLOYABLE",
     "FAMILIES",
     "FIXED",

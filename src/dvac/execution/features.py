@@ -15,13 +15,14 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from .._validate import require_float, require_int
 from .speed import first_slow_index, planned_speed
 
-__all__ = ["FEATURE_NAMES", "FeatureConfig", "decision_features", "window_stats", "FeatureTracker"]
+__all__ = ["FEATURE_NAMES", "FeatureConfig", "decision_features", "window_stats", "FeatureTracker", "previous_remainders"]
 
 FEATURE_NAMES = (
     "v_max", "v_argmax", "v_first_cross", "v_total", "v_max_z", "v_mean_z", "v_head4", "v_tail8",
@@ -173,3 +174,14 @@ class FeatureTracker:
         for env, n in zip(np.asarray(env_ids, dtype=np.int64), np.asarray(n_exec).reshape(-1), strict=True):
             self._window[int(env)].append(self._pending.pop(int(env)))
             self._prev_n[int(env)] = int(n)
+
+
+def previous_remainders(executor: Any, env_ids: np.ndarray) -> list[np.ndarray]:
+    """Per row of a :class:`~dvac.execution.ChunkExecutor` ``executor``, the unexecuted rest of the episode's previous plan, (r, A) ((0, A) before the episode's first
+    adopted chunk: the queue then holds a stale or empty buffer, not a plan). Read it in ``_plan``, before the
+    new chunk is adopted."""
+    out = []
+    for env in np.asarray(env_ids, dtype=np.int64):
+        rest = executor._unexecuted(int(env))
+        out.append(rest if executor.chunk_step[env] >= 0 else rest[:0])
+    return out

@@ -12,8 +12,15 @@ chunk output, and its state is the executor's own (no simulator handle, no look-
 fitted model is an *artifact* of plain numbers (:class:`GateModel`: feature names, scaling, coefficients,
 intercept, the two arms, the provenance of its fit; JSON, no pickle), so deploying it needs NumPy only. The
 artifact's SHA-256 names the method (its first 8 hex digits) and goes, whole, into every episode's strategy
-and so into its fingerprint. :func:`register_gate` registers a loaded artifact's family for the process;
-``dvac fit-gate`` (:mod:`dvac.bench.gate_fit`) writes the artifacts.
+and so into its fingerprint.
+
+One :class:`GateFamily` is registered (``dvac.execution.registry.ARTIFACT_FAMILIES``): it parses any
+``gate-<sha8>-c<C>`` name by its syntax alone (a preset, a unit key, a recorded run need no artifact), and
+looks the artifact up among those *loaded* into the process only when it describes, checks or builds the
+strategy. Artifacts are loaded by content: :func:`register_gate` (a file, in-process), the gate store
+(:mod:`dvac.execution.gate_store`: ``--gates DIR`` and ``RUN_DIR/gates``), or the document a work unit
+carries to its worker. Two different artifacts under the same 8 hex digits are refused, so a method name
+means one artifact in a process. ``dvac fit-gate`` (:mod:`dvac.bench.gate_fit`) writes the artifacts.
 """
 
 from __future__ import annotations
@@ -33,14 +40,17 @@ from .._array import to_numpy
 from .._validate import require_float, require_int
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, DecisionRecord, Plan
 from .context import DEPLOYABLE, BuildContext, Needs
-from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker
-from .labelling import previous_remainders
+from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker, previous_remainders
 from .naming import NUMBER, format_number
 
-__all__ = ["GATE_FORMAT", "GateModel", "GateExecutor", "GateFamily", "register_gate", "artifact_sha256"]
+__all__ = ["GATE_FORMAT", "GATE_NAME", "GATES", "GateModel", "GateConfig", "GateExecutor", "GateFamily", "gate_family",
+           "register_gate", "artifact_sha256"]
 
 GATE_FORMAT = "dvac-gate/1"
 """The artifact's ``format`` field (the loader refuses any other)."""
+
+GATE_NAME = re.compile(rf"^gate-([0-9a-f]{{8}})-c({NUMBER})$")
+"""A gate method's name: ``gate-<the artifact's first 8 hex digits of SHA-256>-c<C>``."""
 
 
 def artifact_sha256(document: Mapping[str, Any]) -> str:
@@ -109,7 +119,12 @@ class GateModel:
 
     @property
     def sha256(self) -> str:
+        """Hex SHA-256 of :meth:`to_document` (the canonical form: what names the method)."""
         return artifact_sha256(self.to_document())
+
+    def method_name(self, cost: float) -> str:
+        """The method that runs this artifact with cost knob C = ``cost``: ``gate-<sha8>-c<C>``."""
+        return f"gate-{self.sha256[:8]}-c{format_number(require_float('cost', cost, low=0.0, high=1.0))}"
 
     @classmethod
     def from_document(cls, document: Mapping[str, Any], *, where: str = "gate artifact") -> GateModel:
@@ -180,36 +195,71 @@ class GateConfig:
     """One gate method: the artifact (by its hash) and the cost knob."""
 
     sha8: str
-    """The artifact's first 8 hex digits of SHA-256 (the family's own artifact)."""
+    """The artifact's first 8 hex digits of SHA-256 (lower case)."""
     cost: float
     """C in [0, 1]: the short arm runs when p > C."""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.sha8, str) or not re.fullmatch(r"[0-9a-f]{8}", self.sha8):
+            raise ValueError(f"sha8 must be 8 lower-case hex digits, got sha8={self.sha8!r}")
         require_float("cost", self.cost, low=0.0, high=1.0)
 
 
 class GateFamily:
-    """``gate-<sha8>-c<C>`` for one loaded artifact (register it with :func:`register_gate`)."""
+    """``gate-<sha8>-c<C>``: names parse by their syntax; the artifacts are those :meth:`add` loaded.
+
+    ``GateFamily(model, ...)`` holds the given artifacts (a family of one's own, e.g. in a test); the
+    registered one (:func:`gate_family`) holds what the process loaded.
+    """
 
     kind = "gate"
     role = DEPLOYABLE
+    examples = ("gate-1a2b3c4d-c0.5",)
+    syntax = ("'gate-<sha8>-c<C>' (a learned gate: the artifact whose SHA-256 starts with sha8, found by content "
+              "with --gates DIR or in RUN_DIR/gates; cost knob C in [0, 1])")
 
-    def __init__(self, model: GateModel, path: str | os.PathLike[str] | None = None) -> None:
+    def __init__(self, *models: GateModel) -> None:
+        self._models: dict[str, GateModel] = {}
+        for model in models:
+            self.add(model)
+
+    def add(self, model: GateModel) -> GateModel:
+        """Load ``model``; returns the loaded artifact (the same one if it was loaded already).
+
+        Raises ValueError when a different artifact with the same first 8 hex digits is loaded: a method
+        name must mean one artifact.
+        """
         if not isinstance(model, GateModel):
             raise ValueError(f"model must be a GateModel, got {type(model).__name__}")
-        self.model, self.path = model, None if path is None else str(path)
-        self.sha256 = model.sha256
-        self.sha8 = self.sha256[:8]
-        self.examples = (f"gate-{self.sha8}-c0.5",)
-        self.syntax = f"'gate-{self.sha8}-c<C>' (the registered gate artifact, cost knob C in [0, 1])"
-        self._pattern = re.compile(rf"^gate-([0-9a-f]{{8}})-c({NUMBER})$")
+        sha256 = model.sha256
+        known = self._models.get(sha256[:8])
+        if known is None:
+            self._models[sha256[:8]] = model
+            return model
+        if known.sha256 != sha256:
+            raise ValueError(f"two different gate artifacts share the first 8 hex digits {sha256[:8]}: "
+                             f"sha256 {known.sha256} (loaded) and {sha256}; a method name must mean one artifact")
+        return known
+
+    def model(self, sha8: str) -> GateModel:
+        """The loaded artifact whose SHA-256 starts with ``sha8``; ValueError naming it when none is."""
+        model = self._models.get(sha8)
+        if model is None:
+            loaded = sorted(self._models) or "none"
+            raise ValueError(f"gate artifact {sha8} is not loaded in this process (loaded: {loaded}): give the "
+                             "directory that holds it with --gates DIR (dvac.execution.gate_store.resolve_gates), "
+                             "or load it with dvac.execution.gate.register_gate(path)")
+        return model
+
+    @property
+    def models(self) -> dict[str, GateModel]:
+        """sha8 -> the loaded artifact (a copy)."""
+        return dict(self._models)
 
     def parse(self, name: str) -> GateConfig | None:
-        m = self._pattern.match(name)
+        m = GATE_NAME.match(name)
         if not m:
             return None
-        if m.group(1) != self.sha8:
-            raise ValueError(f"method {name!r} names gate artifact {m.group(1)}, but the registered one is {self.sha8}")
         return GateConfig(sha8=m.group(1), cost=float(m.group(2)))
 
     def name(self, config: GateConfig) -> str:
@@ -217,12 +267,14 @@ class GateFamily:
 
     def strategy(self, config: GateConfig, chunk_size: int) -> dict[str, Any]:
         """The whole artifact goes into the record (and so into the episode fingerprint), with its hash."""
-        return {"kind": self.kind, "cost": config.cost, "artifact_sha256": self.sha256,
-                "artifact": self.model.to_document()}
+        model = self.model(config.sha8)
+        return {"kind": self.kind, "cost": config.cost, "artifact_sha256": model.sha256,
+                "artifact": model.to_document()}
 
     def check(self, config: GateConfig, chunk_size: int) -> None:
-        if self.model.long_n > chunk_size:
-            raise ValueError(f"method {self.name(config)!r} runs long_n={self.model.long_n} > the policy's chunk "
+        model = self.model(config.sha8)
+        if model.long_n > chunk_size:
+            raise ValueError(f"method {self.name(config)!r} runs long_n={model.long_n} > the policy's chunk "
                              f"size H={chunk_size}")
 
     def needs(self, config: GateConfig) -> Needs:
@@ -230,14 +282,22 @@ class GateFamily:
         return Needs()
 
     def build(self, config: GateConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
-        return GateExecutor(policy, self.model, config.cost, num_envs=context.num_envs, record=context.record)
+        return GateExecutor(policy, self.model(config.sha8), config.cost, num_envs=context.num_envs,
+                            record=context.record)
 
 
-def register_gate(path: str | os.PathLike[str]) -> GateFamily:
-    """Load the artifact at ``path`` and register its ``gate-<sha8>-c<C>`` family for the process (one gate
-    family at a time: :func:`dvac.execution.unregister` ``("gate")`` first to switch)."""
-    from .registry import register
+GATES = GateFamily()
+"""The registered gate family (``dvac.execution.registry.ARTIFACT_FAMILIES``): what the process loaded."""
 
-    family = GateFamily(GateModel.load(path), path)
-    register(family)
-    return family
+
+def gate_family() -> GateFamily:
+    """The registered gate family (the one :func:`dvac.execution.parse_method` hands ``gate-...`` names to)."""
+    return GATES
+
+
+def register_gate(path: str | os.PathLike[str] | GateModel) -> GateModel:
+    """Load the artifact at ``path`` (or a :class:`GateModel`) into the process, so that its
+    ``gate-<sha8>-c<C>`` methods run here; returns the loaded model. Raises ValueError for a file that is
+    not an artifact, or a different artifact under the same 8 hex digits already loaded."""
+    model = path if isinstance(path, GateModel) else GateModel.load(path)
+    return gate_family().add(model)

@@ -28,21 +28,10 @@ import numpy as np
 from .._array import to_numpy
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, Plan
 from .context import ORACLE, BuildContext, Needs
-from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker
+from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker, previous_remainders
 from .oracle import HindsightConfig, HindsightFamily, HindsightOracle, build_with_simulator
 
 __all__ = ["LabellingOracle", "LabellingFamily", "previous_remainders", "labelling_registered"]
-
-
-def previous_remainders(executor: ChunkExecutor, env_ids: np.ndarray) -> list[np.ndarray]:
-    """Per row, the unexecuted rest of the episode's previous plan, (r, A) ((0, A) before the episode's first
-    adopted chunk: the queue then holds a stale or empty buffer, not a plan). Read it in ``_plan``, before the
-    new chunk is adopted."""
-    out = []
-    for env in np.asarray(env_ids, dtype=np.int64):
-        rest = executor._unexecuted(int(env))
-        out.append(rest if executor.chunk_step[env] >= 0 else rest[:0])
-    return out
 
 
 class LabellingOracle(HindsightOracle):

@@ -9,9 +9,10 @@ null model, an oracle, or a deployable rule) and what a config **needs** (:class
 weak policy, a cap on the seeds, samples per query), and builds its executor from a :class:`BuildContext`
 that carries exactly what it declared.
 
-:data:`FAMILIES` is the whole list of built-in families; adding a strategy is its module plus one line
-there. A family from outside the package is added for the life of the process with :func:`register`, or
-for a block with :func:`registered`::
+:data:`FAMILIES` is the whole list of built-in families that run from their name alone; adding a strategy
+is its module plus one line there (:data:`ARTIFACT_FAMILIES`: those whose names point at a fitted artifact,
+the learned gate). A family from outside the package is added for the life of the process with
+:func:`register`, or for a block with :func:`registered`::
 
     with registered(MyFamily()):      # parse_method("my-thing-3") works in the CLI and the benchmark
         ...
@@ -39,6 +40,7 @@ from .disagreement import DisagreeFamily
 from .dvac_variants import DVACVariantFamily
 from .ensemble import TEFamily
 from .fixed import FixedConfig, FixedFamily
+from .gate import GATES
 from .multi_sample import SpreadFamily
 from .naming import format_number
 from .oracle import HindsightFamily, ShadowFamily
@@ -58,6 +60,7 @@ __all__ = [
     "DEPLOYABLE",
     "ROLES",
     "FAMILIES",
+    "ARTIFACT_FAMILIES",
     "register",
     "unregister",
     "registered",
@@ -117,6 +120,13 @@ FAMILIES: tuple[StrategyFamily, ...] = (
     HindsightFamily(),     # oracle-hindsight-k10 (needs the simulator) oracle.py
 )
 """The built-in strategy families, in the order help texts list them."""
+
+ARTIFACT_FAMILIES: tuple[StrategyFamily, ...] = (
+    GATES,                 # gate-<sha8>-c0.5 (a fitted artifact)      gate.py
+)
+"""Built-in families whose methods name a fitted artifact, loaded by content (``dvac.execution.gate_store``):
+registered after :data:`FAMILIES` and never unregistered, but not in it, since their methods cannot run
+without an artifact file (a preset of every family, a table of every method, lists :data:`FAMILIES`)."""
 
 _REQUIRED = ("parse", "name", "strategy", "check", "needs", "build")
 _families: dict[str, StrategyFamily] = {}
@@ -194,7 +204,7 @@ def register(family: StrategyFamily) -> StrategyFamily:
 
 def unregister(kind: str) -> StrategyFamily:
     """Remove the registered family of ``kind`` (not a built-in one); returns it."""
-    if any(f.kind == kind for f in FAMILIES):
+    if any(f.kind == kind for f in (*FAMILIES, *ARTIFACT_FAMILIES)):
         raise ValueError(f"the built-in strategy family {kind!r} cannot be unregistered")
     if kind not in _families:
         raise ValueError(f"no strategy family of kind {kind!r} is registered (registered: {sorted(_families)})")
@@ -212,7 +222,8 @@ def registered(family: StrategyFamily) -> Iterator[StrategyFamily]:
 
 
 def families() -> tuple[StrategyFamily, ...]:
-    """The registered families: :data:`FAMILIES`, then the ones :func:`register` added, in that order."""
+    """The registered families: :data:`FAMILIES`, :data:`ARTIFACT_FAMILIES`, then the ones :func:`register`
+    added, in that order."""
     return tuple(_families.values())
 
 
@@ -391,6 +402,6 @@ def default_methods(
     )
 
 
-for _family in FAMILIES:
+for _family in (*FAMILIES, *ARTIFACT_FAMILIES):
     register(_family)
 del _family
