@@ -24,6 +24,7 @@ FILE_COST_S: dict[str, float] = {
     "tests/bench/test_envs_metaworld_env.py": 140.0,
     "tests/bench/test_ray_runner.py": 120.0,
     "tests/test_cli.py": 70.0,
+    "tests/test_cli_gates.py": 60.0,
     "tests/bench/test_resume.py": 40.0,
     "tests/bench/test_report.py": 40.0,
     "tests/bench/test_processes.py": 30.0,

@@ -45,6 +45,17 @@ def _arg(tp: Any, *, metavar: str | None = None, hint: str | None = None, help: 
     return Annotated[(tp, *marks, tyro.conf.arg(metavar=metavar, help_behavior_hint=hint, help=help))]
 
 
+def _gates_arg() -> Any:
+    """``--gates DIR``, repeatable (``--gates a --gates b``): directories of gate artifacts."""
+    help = ("A directory of gate artifacts (dvac fit-gate --out); repeat the flag for several. A gate-<sha8>-c<C> "
+            "method is found there by content (the artifact whose SHA-256 starts with sha8), or in RUN_DIR/gates, "
+            "where each run keeps a copy of the artifacts it ran.")
+    if tyro is None:
+        return tuple[Path, ...]
+    return Annotated[(tuple[Path, ...], tyro.conf.UseAppendAction,
+                      tyro.conf.arg(metavar="DIR", help_behavior_hint="(default: none)", help=help))]
+
+
 def _choices(names: Any) -> str:
     return "{" + ",".join(names) + "}"
 
@@ -134,6 +145,7 @@ class Eval:
     """Test condition."""
     methods: _arg(tuple[str, ...] | None, metavar="METHOD [METHOD ...]", hint="(default: the quick preset's)",
                   help="Strategies by name: " + method_syntaxes() + ".") = None
+    gates: _gates_arg() = ()
     episodes: int = 50
     """Episodes per method (layout seeds 1,000,000 ...)."""
     max_episode_steps: int = 300
@@ -184,6 +196,7 @@ class Bench:
     """Test conditions (cases: every task x condition)."""
     methods: _arg(tuple[str, ...] | None, metavar="METHOD [METHOD ...]", hint="(default: the preset's)",
                   help="Strategies by name: " + method_syntaxes() + ".") = None
+    gates: _gates_arg() = ()
     latency_steps: _arg(int | None, metavar="INT", hint="(default: the preset's, 0)") = None
     """Simulated inference delay d in control steps, for every method."""
     redo: bool = False
@@ -298,7 +311,7 @@ def _eval(cmd: Eval) -> None:
         condition=cmd.condition, methods=cmd.methods if cmd.methods is not None else get_preset("quick").methods,
         episodes=cmd.episodes, max_episode_steps=cmd.max_episode_steps, num_envs=cmd.num_envs,
         num_steps=cmd.num_steps, workers=cmd.workers, allow_task_mismatch=cmd.allow_task_mismatch,
-        latency_steps=cmd.latency_steps,
+        latency_steps=cmd.latency_steps, gate_dirs=cmd.gates,
     )
     print(_table(summary))
     for note in notes:
@@ -318,7 +331,8 @@ def _bench(cmd: Bench) -> None:
         warmup = preset.train.get("warmup_steps", TRAIN_PRESETS[preset.train_preset].warmup_steps)
         train = {**preset.train, "steps": steps, "warmup_steps": min(warmup, steps)}
     preset = preset.with_overrides(episodes=cmd.episodes, latency_steps=cmd.latency_steps, demos_per_task=cmd.demos,
-                                   methods=None if cmd.methods is None else tuple(cmd.methods), train=train)
+                                   methods=None if cmd.methods is None else tuple(cmd.methods), train=train,
+                                   gate_dirs=tuple(str(d) for d in cmd.gates) or None)
     run_dir = cmd.run_dir or Path("runs") / preset.name
     summary = run_bench(preset, run_dir, workers=cmd.workers, redo=cmd.redo, progress=cmd.progress,
                         runner_factory=lambda n: make_runner(n, cmd.runner, ray_address=cmd.ray_address))

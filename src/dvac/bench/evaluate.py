@@ -97,6 +97,9 @@ class WorkUnit:
     """:class:`EvalConfig` fields."""
     train_seed: int = 0
     """Training seed of the checkpoint (runs with several training seeds keep one file per seed)."""
+    gate: dict[str, Any] | None = None
+    """The artifact document of a ``gate-<sha8>-c<C>`` method (None for other methods): carried with the unit,
+    so a worker process or a Ray task on another machine builds the gate from it, with no path to read."""
 
     @property
     def unit_key(self) -> UnitKey:
@@ -117,7 +120,17 @@ class WorkUnit:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["seeds"] = list(self.seeds)
+        if d["gate"] is None:  # absent for other methods, so their units read as before the field
+            del d["gate"]
         return d
+
+    def method_spec(self) -> MethodSpec:
+        """The unit's parsed method, the artifact it carries (a gate's) loaded into this process first."""
+        if self.gate is not None:
+            from dvac.execution.gate_store import load_carried_gate
+
+            load_carried_gate(self.method, self.gate)
+        return parse_method(self.method)
 
 
 @dataclass(frozen=True)
@@ -157,7 +170,7 @@ def run_unit(
 
     cfg = EvalConfig(**unit.eval)
     torch.set_num_threads(cfg.torch_threads)
-    method = parse_method(unit.method)
+    method = unit.method_spec()
     unit = _seeds_for(method, unit)  # an expensive method may declare that it runs the first K seeds only
     env_config = EnvConfig(task=unit.task, condition=unit.condition, **unit.env)
     fingerprint = unit_fingerprint(unit)
@@ -380,7 +393,7 @@ def unit_fingerprint(unit: WorkUnit) -> dict[str, Any]:
     from .envs import EnvConfig
 
     cfg = EvalConfig(**unit.eval)
-    method = parse_method(unit.method)
+    method = unit.method_spec()
     env_config = EnvConfig(task=unit.task, condition=unit.condition, **unit.env)
     horizon = int(checkpoint_document(unit.checkpoint)["policy_config"]["chunk_size"])
     method.check_chunk_size(horizon)

@@ -5,7 +5,7 @@ The one place evaluation is orchestrated, for ``dvac bench`` (:func:`run_bench`)
 
     check everything (cases, methods, chunk size, latency, checkpoint, run kind)   nothing written yet
     -> data/<task>/ (collect) -> checkpoints/<name>/ (train)                       bench only, reused
-    -> plan the units -> refuse stale episodes -> run.json (the plan)              dvac.rundir
+    -> plan the units -> refuse stale episodes -> gates/, run.json (the plan)      dvac.rundir
     -> the runner runs each unit: episodes/<unit>.jsonl, one line per episode     evaluate.run_unit
     -> run.json (timings) -> summary.json (+ report.md, report.html)              analysis, report
 
@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from dvac.execution import MethodSpec, parse_method
+from dvac.execution.gate_store import gate_document, resolve_gates, store_gates
 from dvac.records import package_versions, read_jsonl
 from dvac.rundir import PlannedUnit, check_kind, lock_run_dir, write_plan, write_summary
 
@@ -181,9 +182,10 @@ def check_methods(methods: Sequence[str], *, chunk_size: int, num_steps: int, la
     return specs
 
 
-def _check_preset(preset: BenchPreset) -> None:
-    """Every check of a benchmark run that needs no data or checkpoint: cases, the training recipe, methods
-    against H, M and the latency."""
+def _check_preset(preset: BenchPreset, run_dir: Path) -> None:
+    """Every check of a benchmark run that needs no data or checkpoint: cases, the training recipe, the gate
+    methods' artifacts (found in ``preset.gate_dirs`` and ``RUN_DIR/gates``, then loaded), methods against H,
+    M and the latency."""
     from .envs import EnvConfig
     from .policy.config import PolicyConfig
     from .train.config import TrainConfig
@@ -192,6 +194,7 @@ def _check_preset(preset: BenchPreset) -> None:
         EnvConfig(task=task, condition=condition, max_episode_steps=preset.max_episode_steps)
     for seed in preset.train_seeds:  # the recipe of every training job (e.g. warmup_steps <= steps)
         TrainConfig.preset(preset.train_preset, **{**preset.train, "seed": seed})
+    resolve_gates(preset.methods, preset.gate_dirs, run_dir)
     chunk_size = int(preset.policy.get("chunk_size", PolicyConfig.chunk_size))
     check_methods(preset.methods, chunk_size=chunk_size, num_steps=preset.num_steps,
                   latency_steps=preset.latency_steps)
@@ -201,7 +204,8 @@ def evaluation_units(
     preset: BenchPreset, run_dir: Path, checkpoints: dict[tuple[str, int], Path]
 ) -> list[WorkUnit]:
     """The preset's units, each with the seeds its method runs (a method may cap them, e.g. the hindsight
-    oracle's first K), so the plan says exactly what will be run."""
+    oracle's first K), so the plan says exactly what will be run, and a gate method's artifact document
+    (loaded by :func:`~dvac.execution.gate_store.resolve_gates` first), which its workers build it from."""
     from .envs import evaluation_seeds
 
     seeds = tuple(evaluation_seeds(preset.episodes))
@@ -230,6 +234,7 @@ def evaluation_units(
                         env={"max_episode_steps": preset.max_episode_steps},
                         eval=eval_cfg,
                         train_seed=train_seed,
+                        gate=gate_document(spec.name),
                     )
                 )
     return units
@@ -311,7 +316,7 @@ def run_bench(
     """
     if isinstance(preset, str):
         preset = get_preset(preset)
-    _check_preset(preset)
+    _check_preset(preset, Path(run_dir))
     n_workers = preset.workers if workers is None else workers
     runner = runner_factory(n_workers)
     run_dir = Path(run_dir)
@@ -338,6 +343,7 @@ def _run_bench(preset: BenchPreset, run_dir: Path, *, n_workers: int, runner: Ru
         stage_s["train"], mark = time.time() - mark, time.time()
         units = evaluation_units(preset, run_dir, checkpoints)
         prepare_units(units, redo=redo)
+        store_gates(run_dir, [u.gate for u in units if u.gate is not None])
         write_run_manifest(run_dir, "bench", preset, units)
         _log(
             f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with {n_workers} "
@@ -409,13 +415,16 @@ def plan_eval(
     workers: int,
     allow_task_mismatch: bool = False,
     latency_steps: int = 0,
+    gate_dirs: Sequence[str | os.PathLike] = (),
 ) -> tuple[list[WorkUnit], BenchPreset]:
     """Validate a stand-alone evaluation (one checkpoint, task and condition) and plan its units; writes nothing.
 
     Raises ValueError (FileNotFoundError for a missing checkpoint) naming the bad argument: an unknown task,
     condition or method, no method, a method that does not fit the checkpoint's chunk size, the Euler steps
     or the latency, a corrupt checkpoint, or a task the checkpoint was not trained on (unless
-    ``allow_task_mismatch``; a multi-task checkpoint always refuses one).
+    ``allow_task_mismatch``; a multi-task checkpoint always refuses one), or a gate method whose artifact
+    is in neither ``gate_dirs`` nor ``RUN_DIR/gates`` (see :func:`dvac.execution.gate_store.resolve_gates`;
+    the artifacts found are loaded into this process).
     """
     from .envs import EnvConfig, resolve_task
 
@@ -423,6 +432,10 @@ def plan_eval(
     EnvConfig(task=task, condition=condition, max_episode_steps=max_episode_steps)
     for method in methods:  # a misspelt method is refused before the checkpoint is read
         parse_method(method)
+    if isinstance(gate_dirs, str | os.PathLike):
+        raise ValueError(f"gate_dirs must be a sequence of directories, got gate_dirs={str(gate_dirs)!r}")
+    gate_dirs = tuple(str(d) for d in gate_dirs)
+    resolve_gates(methods, gate_dirs, run_dir)
     checkpoint = Path(checkpoint)
     document = check_checkpoint(checkpoint)
     horizon = int(document["policy_config"].get("chunk_size", 0))
@@ -447,6 +460,7 @@ def plan_eval(
         num_steps=num_steps,
         workers=workers,
         latency_steps=latency_steps,
+        gate_dirs=gate_dirs,
     )
     units = evaluation_units(preset, Path(run_dir), {(task, 0): checkpoint})
     return units, preset
@@ -472,6 +486,7 @@ def run_eval(
     with lock_run_dir(run_dir):
         check_kind(run_dir, "eval", way_out=_WAY_OUT)
         prepare_units(units, redo=redo)
+        store_gates(run_dir, [u.gate for u in units if u.gate is not None])
         write_run_manifest(run_dir, "eval", preset, units)
         evaluate_units(units, runner, progress=progress)
         write_run_manifest(run_dir, "eval", preset, units, wall_time_s=time.time() - started)

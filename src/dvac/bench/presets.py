@@ -110,6 +110,9 @@ class BenchPreset:
     """Evaluation episodes per method per case (identical layout seeds for every method)."""
     methods: tuple[str, ...] = tuple(default_methods())
     """Execution strategies (see :func:`dvac.bench.evaluate.parse_method`)."""
+    gate_dirs: tuple[str, ...] = ()
+    """Directories of gate artifacts (``dvac fit-gate --out``) where ``gate-<sha8>-c<C>`` methods are found by
+    content, besides the run directory's own ``gates/`` (:func:`dvac.execution.gate_store.resolve_gates`)."""
     max_episode_steps: int = 300
     """Evaluation step limit (< MetaWorld's 500)."""
     num_envs: int = 8
@@ -134,7 +137,10 @@ class BenchPreset:
         self._check_demo_modes()
         require_bool("record_hand_path", self.record_hand_path)
         for method in self.methods:
-            parse_method(method)
+            parse_method(method)  # a gate's name by its syntax: its artifact is resolved when a run starts
+        if isinstance(self.gate_dirs, str) or not all(isinstance(d, str) and d for d in self.gate_dirs):
+            raise ValueError(f"gate_dirs must be a tuple of directory paths, got gate_dirs={self.gate_dirs!r}")
+        object.__setattr__(self, "gate_dirs", tuple(self.gate_dirs))
         if not self.train_seeds:
             raise ValueError("train_seeds must name at least one seed")
 
@@ -202,6 +208,8 @@ class BenchPreset:
             del d["demo_modes"]
         if not self.record_hand_path:  # likewise absent when off
             del d["record_hand_path"]
+        if not self.gate_dirs:  # likewise absent when none
+            del d["gate_dirs"]
         return d
 
 
