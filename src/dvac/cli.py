@@ -388,12 +388,23 @@ def _report(cmd: Report) -> None:
     print(f"[dvac] report: {paths.html} and {paths.markdown}")
 
 
+GATE_COSTS = (0.3, 0.5, 0.7)
+"""The cost knobs C of the method names ``dvac fit-gate`` prints for each artifact (any C in [0, 1] runs)."""
+
+
 def _fit_gate(cmd: FitGate) -> None:
     from .bench.gate_fit import write_gates
+    from .execution.gate import GateModel
 
+    names = []
     for path in write_gates(cmd.run_dir, cmd.out, leave_one_task_out=cmd.leave_one_task_out, short=cmd.short,
                             long=cmd.long, reward_margin=cmd.reward_margin, c=cmd.c):
-        print(f"[dvac] gate: {path}")
+        model = GateModel.load(path)
+        methods = [model.method_name(c) for c in GATE_COSTS]
+        names += methods
+        print(f"[dvac] gate: {path} (sha256 {model.sha256}): {' '.join(methods)}")
+    print(f"[dvac] evaluate them with: dvac eval ... --methods fixed-4 {names[0]} --gates {cmd.out} "
+          f"(or dvac bench ... --methods ... --gates {cmd.out}; any cost knob C in [0, 1] runs)")
 
 
 COMMANDS: dict[str, tuple[type, Any]] = {

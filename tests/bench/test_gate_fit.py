@@ -4,6 +4,7 @@ errors, and the fitted artifact driving a GateExecutor (NumPy only at deployment
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from dvac.bench.gate_fit import fit_gate
 from dvac.cli import main
 from dvac.execution.features import FEATURE_NAMES
 from dvac.execution.gate import GateModel
+from dvac.execution.gate_store import find_gates
 from dvac.records import append_jsonl
 from dvac.rundir import PlannedUnit, UnitKey, episodes_path, write_plan
 
@@ -78,7 +80,16 @@ def test_fit_gate_command_writes_plain_artifacts(tmp_path, capsys) -> None:
     doc = json.loads((out / "gate.json").read_text())
     assert doc["format"] == "dvac-gate/1" and doc["feature_names"] == list(FEATURE_NAMES)
     assert GateModel.load(out / "gate-without-a-v3.json").provenance["left_out_task"] == "a-v3"
-    assert "gate.json" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "gate.json" in printed
+    # it prints the method names it wrote, for each artifact and a few C, which resolve from OUT by content
+    names = re.findall(r"gate-[0-9a-f]{8}-c[0-9.]+", printed)
+    for name in written:
+        model = GateModel.load(out / name)
+        assert {model.method_name(c) for c in (0.3, 0.5, 0.7)} <= set(names)
+    found = find_gates(names, [out])
+    assert sorted(m.sha256 for m, _ in found.values()) == sorted(GateModel.load(out / n).sha256 for n in written)
+    assert f"--gates {out}" in printed
     # errors: exit code != 0 and one line naming what
     assert main(["fit-gate", str(tmp_path / "nowhere"), "--out", str(out)]) != 0
     assert main(["fit-gate", str(run), "--out", str(out), "--c", "0"]) != 0
