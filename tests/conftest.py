@@ -40,6 +40,8 @@ FILE_COST_S: dict[str, float] = {
     "tests/bench/test_peers.py": 6.0,
     "tests/bench/test_envs_perturbations.py": 5.0,
     "tests/bench/test_calibrate.py": 4.0,
+    "tests/test_cli_label.py": 40.0,
+    "tests/bench/test_training_pair.py": 25.0,
 }
 """Rough seconds of pytest per test file (quiet, one core), for the order in which xdist hands files out.
 

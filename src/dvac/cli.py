@@ -382,6 +382,34 @@ def _calibrate(cmd: Calibrate) -> None:
 
 
 @dataclass(frozen=True)
+class Label:
+    """Oracle-label a bench run's decisions on training layouts (its own policies and settings), for dvac fit-gate."""
+
+    bench_dir: _positional(Path)
+    """A run directory written by `dvac bench` (its checkpoints and evaluation settings are used)."""
+    out: Path
+    """The labelling run directory (resumable; then `dvac fit-gate OUT --out GATES`)."""
+    episodes: int = 50
+    """Training layouts per case (seeds below the evaluation seeds, disjoint from them)."""
+    method: str = "oracle-label"
+    """The labelling oracle: 'oracle-label' with oracle-hindsight's options (e.g. oracle-label-h16)."""
+    tasks: tuple[str, ...] | None = None
+    """Label these tasks of the bench run only (default: every case)."""
+    seed_offset: int = 0
+    """First labelling layout: LABEL_SEED_BASE + this (more layouts later: the next offset)."""
+    workers: int = 2
+    """Parallel worker processes (1: in this process)."""
+
+
+def _label(cmd: Label) -> None:
+    from .bench.labelling import label_bench_run
+
+    out = label_bench_run(cmd.bench_dir, cmd.out, episodes=cmd.episodes, method=cmd.method, tasks=cmd.tasks,
+                          seed_offset=cmd.seed_offset, workers=cmd.workers)
+    print(f"[dvac] labelled decisions: {out} (next: dvac fit-gate {out} --out GATES)")
+
+
+@dataclass(frozen=True)
 class CompareTrainings:
     """A multimodal run beside its unimodal control: success, calls, frontier and null gaps, the choice window."""
 
@@ -433,7 +461,7 @@ COMMANDS: dict[str, tuple[type, Any]] = {
     "collect": (Collect, _collect), "train": (Train, _train), "eval": (Eval, _eval), "bench": (Bench, _bench),
     "analyze": (Analyze, _analyze), "report": (Report, _report), "calibrate": (Calibrate, _calibrate),
     "fit-gate": (FitGate, _fit_gate), "import-lerobot": (ImportLerobot, _import_lerobot),
-    "compare-trainings": (CompareTrainings, _compare_trainings),
+    "label": (Label, _label), "compare-trainings": (CompareTrainings, _compare_trainings),
 }
 """Subcommand name -> (its arguments' dataclass, the function that runs it)."""
 

@@ -197,3 +197,16 @@ def test_bench_overrides_refused_up_front(tmp_path, capsys, flags, message):
     assert main(["bench", "--preset", "smoke", "--run-dir", str(run_dir), "--no-progress", *flags]) == 2
     assert message in capsys.readouterr().err
     assert not run_dir.exists()  # nothing was written
+
+
+def test_every_preset_reads_back_from_its_run_json_config():
+    """``BenchPreset.from_dict`` is ``to_dict``'s inverse through JSON (what ``dvac label`` reads from a bench run),
+    and it names an unknown field."""
+    import json
+
+    from dvac.bench.presets import PRESETS, BenchPreset
+
+    for name, preset in PRESETS.items():
+        assert BenchPreset.from_dict(json.loads(json.dumps(preset.to_dict()))) == preset, name
+    with pytest.raises(ValueError, match=r"unknown preset fields \['colour'\]"):
+        BenchPreset.from_dict({**PRESETS["smoke"].to_dict(), "colour": "red"})

@@ -125,11 +125,16 @@ class WorkUnit:
         return d
 
     def method_spec(self) -> MethodSpec:
-        """The unit's parsed method, the artifact it carries (a gate's) loaded into this process first."""
+        """The unit's parsed method, the artifact it carries (a gate's) loaded into this process first, and the
+        labelling oracle's family registered here when the unit is a labelling one."""
         if self.gate is not None:
             from dvac.execution.gate_store import load_carried_gate
 
             load_carried_gate(self.method, self.gate)
+        from dvac.execution.labelling import is_labelling_method, register_labelling
+
+        if is_labelling_method(self.method):
+            register_labelling()
         return parse_method(self.method)
 
 

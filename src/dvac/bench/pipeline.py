@@ -201,14 +201,17 @@ def _check_preset(preset: BenchPreset, run_dir: Path) -> None:
 
 
 def evaluation_units(
-    preset: BenchPreset, run_dir: Path, checkpoints: dict[tuple[str, int], Path]
+    preset: BenchPreset, run_dir: Path, checkpoints: dict[tuple[str, int], Path], *,
+    seeds: Sequence[int] | None = None,
 ) -> list[WorkUnit]:
     """The preset's units, each with the seeds its method runs (a method may cap them, e.g. the hindsight
     oracle's first K), so the plan says exactly what will be run, and a gate method's artifact document
-    (loaded by :func:`~dvac.execution.gate_store.resolve_gates` first), which its workers build it from."""
+    (loaded by :func:`~dvac.execution.gate_store.resolve_gates` first), which its workers build it from.
+    ``seeds``: the layouts (default: the preset's ``episodes`` evaluation seeds; labelling passes training
+    layouts, :func:`~dvac.bench.labelling.label_bench_run`)."""
     from .envs import evaluation_seeds
 
-    seeds = tuple(evaluation_seeds(preset.episodes))
+    seeds = tuple(evaluation_seeds(preset.episodes)) if seeds is None else tuple(int(s) for s in seeds)
     eval_cfg = dataclasses.asdict(
         EvalConfig(
             num_envs=preset.num_envs, num_steps=preset.num_steps, tail=min(5, preset.num_steps),

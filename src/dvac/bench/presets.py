@@ -201,6 +201,24 @@ class BenchPreset:
         conditions = conditions or self.conditions
         return dataclasses.replace(self, cases=tuple((t, c) for t in tasks for c in conditions))
 
+    @classmethod
+    def from_dict(cls, data: Any) -> BenchPreset:
+        """The inverse of :meth:`to_dict` (a run's ``run.json`` config): lists back to tuples, every field
+        validated again; an unknown field is refused, naming it."""
+        if not isinstance(data, dict):
+            raise ValueError(f"a preset config must be a JSON object, got {type(data).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown preset fields {unknown} (known: {sorted(names)})")
+        values = dict(data)
+        if "cases" in values:
+            values["cases"] = tuple(tuple(c) for c in values["cases"])
+        for name in ("train_seeds", "methods", "gate_dirs"):
+            if name in values:
+                values[name] = tuple(values[name])
+        return cls(**values)
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["cases"] = [list(c) for c in self.cases]

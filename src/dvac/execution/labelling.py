@@ -31,7 +31,8 @@ from .context import ORACLE, BuildContext, Needs
 from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker, previous_remainders
 from .oracle import HindsightConfig, HindsightFamily, HindsightOracle, build_with_simulator
 
-__all__ = ["LabellingOracle", "LabellingFamily", "previous_remainders", "labelling_registered"]
+__all__ = ["LabellingOracle", "LabellingFamily", "previous_remainders", "labelling_registered", "register_labelling",
+           "is_labelling_method"]
 
 
 class LabellingOracle(HindsightOracle):
@@ -121,3 +122,20 @@ def labelling_registered() -> Iterator[LabellingFamily]:
         yield family
     finally:
         unregister(family.kind)
+
+
+def is_labelling_method(name: str) -> bool:
+    """Whether ``name`` is an ``oracle-label`` method (by its syntax; nothing is registered)."""
+    return isinstance(name, str) and LabellingFamily._pattern.match(name) is not None
+
+
+def register_labelling() -> LabellingFamily:
+    """The ``oracle-label`` family, registered for the rest of the process when it is not yet: what a worker
+    process (a pool's, a Ray task's) does before it runs a labelling unit, since the driver's
+    :func:`labelling_registered` block does not reach it."""
+    from .registry import families, register
+
+    for family in families():
+        if family.kind == LabellingFamily.kind:
+            return family
+    return register(LabellingFamily())

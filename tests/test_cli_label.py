@@ -1,0 +1,66 @@
+"""dvac label: a bench run's own policies and settings, oracle-labelled on training layouts, on worker processes;
+resumable; refused for what is not a bench run, a task it lacks, or a method that is no labelling oracle."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from dvac.bench.decisions import LABEL_SEED_BASE, load_decisions
+from dvac.bench.envs import EVAL_SEED_BASE
+from dvac.cli import main
+from dvac.execution.features import FEATURE_NAMES
+
+pytest.importorskip("metaworld")
+pytest.importorskip("torch")
+
+METHOD = "oracle-label-h16-c8"
+"""A short look-ahead: the labelling's mechanics, not its quality, are under test."""
+
+
+@pytest.fixture(scope="module")
+def bench_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("bench") / "run"
+    assert main(["bench", "--preset", "smoke", "--run-dir", str(run_dir), "--no-progress", "--episodes", "1",
+                 "--demos", "2", "--train-steps", "15", "--workers", "1", "--methods", "fixed-4"]) == 0
+    return run_dir
+
+
+def _units(run_dir):
+    return json.loads((run_dir / "run.json").read_text())["config"]["units"]
+
+
+@pytest.mark.slow
+def test_label_uses_the_bench_runs_policy_and_settings_on_training_layouts(bench_run, tmp_path, capsys):
+    out = tmp_path / "label"
+    assert main(["label", str(bench_run), "--out", str(out), "--episodes", "2", "--method", METHOD,
+                 "--workers", "2"]) == 0
+    assert f"dvac fit-gate {out}" in capsys.readouterr().out
+    bench_units = json.loads((bench_run / "run.json").read_text())["config"]
+    (unit,) = _units(out)
+    assert unit["checkpoint"] == str(bench_run / "checkpoints" / "button-press-topdown-v3-s0")
+    assert unit["seeds"] == [LABEL_SEED_BASE, LABEL_SEED_BASE + 1] and max(unit["seeds"]) < EVAL_SEED_BASE
+    assert unit["env"] == {"max_episode_steps": bench_units["max_episode_steps"]}
+    assert (unit["eval"]["num_envs"], unit["eval"]["num_steps"]) == (bench_units["num_envs"], bench_units["num_steps"])
+    source = json.loads((out / "run.json").read_text())["config"]["source"]
+    assert source["bench_dir"] == str(bench_run) and source["method"] == METHOD
+    decisions = load_decisions(out)
+    assert decisions.features.shape[1] == len(FEATURE_NAMES) and decisions.features.shape[0] >= 2
+    assert set(decisions.task.tolist()) == {"button-press-topdown-v3"}
+    episodes = out / "episodes" / f"button-press-topdown-v3__clean__{METHOD}.jsonl"
+    before = episodes.read_bytes()
+    assert main(["label", str(bench_run), "--out", str(out), "--episodes", "2", "--method", METHOD,
+                 "--workers", "1"]) == 0  # resumed: both layouts are done, nothing is run or appended
+    assert episodes.read_bytes() == before
+
+
+@pytest.mark.slow
+def test_label_refuses_what_it_cannot_label(bench_run, tmp_path, capsys):
+    out = tmp_path / "label"
+    assert main(["label", str(bench_run), "--out", str(out), "--method", "oracle-hindsight"]) == 2
+    assert "oracle-label method" in capsys.readouterr().err
+    assert main(["label", str(bench_run), "--out", str(out), "--tasks", "reach"]) == 2
+    assert "tasks must name tasks of the bench run" in capsys.readouterr().err
+    assert main(["label", str(out), "--out", str(tmp_path / "x")]) != 0
+    assert not (out / "run.json").exists()
