@@ -165,3 +165,32 @@ def test_a_copied_rule_in_the_steady_state_keeps_deciding_like_the_original():
             np.testing.assert_array_equal(twin.decide(v), want)
     for twin in copies:
         np.testing.assert_array_equal(twin._window, rule._window)
+
+
+@pytest.mark.parametrize("framework", ["numpy", "torch"])
+@pytest.mark.parametrize("shape", [(1, 16, 7), (3, 5, 8), (2, 9, 13), (2, 4, 1), (0, 4, 3)])
+def test_other_batch_and_action_shapes_equal_the_reference_bits(framework, shape):
+    # The fast path sums over D on a (B*H, D) view of its flat buffers: one row, no row, and D on both
+    # sides of 8 (where NumPy's innermost sums turn pairwise) must still give the reference's bits.
+    rng = np.random.default_rng(11)
+    b, h, d = shape
+    w = rng.normal(size=(d, d)) * 0.7
+    if framework == "numpy":
+        def velocity(x, t):
+            return np.tanh(x @ w) + t[:, None, None] * x
+
+        noise = rng.normal(size=shape)
+    else:
+        torch = pytest.importorskip("torch")
+        tw = torch.from_numpy(w)
+
+        def velocity(x, t):
+            return torch.tanh(x @ tw) + t[:, None, None] * x
+
+        noise = torch.from_numpy(rng.normal(size=shape))
+    for convention in ("noise_at_1", "noise_at_0"):
+        got = dvac.sample(velocity, noise, 6, tail=4, convention=convention)
+        actions, estimates, times, variance = reference_sample(velocity, noise, 6, 4, convention)
+        for name, want in (("actions", actions), ("estimates", estimates), ("times", times), ("variance", variance)):
+            _same(getattr(got, name), want, f"{name} of shape {shape}, {convention}")
+        assert tuple(got.variance.shape) == (b, h)

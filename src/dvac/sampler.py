@@ -206,19 +206,22 @@ class _Plan:
             column.flags.writeable = False
         return column
 
-    def host_factors(self, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray]:
-        """(K, 1, 1, 1) factors t_i (1 - t_i for noise_at_0, formed in Python floats) and (K,) times of the
-        kept steps, cast to ``dtype``, read-only (the times are copied out)."""
+    def host_factors(self, dtype: np.dtype) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The kept steps' constants cast to ``dtype``, read-only: the (K, 1) factors t_i (1 - t_i for
+        noise_at_0, formed in Python floats), their (K,) times (copied out) and K as a 0-d array, the divisor
+        of the variance's means (a 0-d array of the dtype divides as the Python int does, cast to the same
+        value, with less conversion per call)."""
         key = ("factors", dtype)
-        pair = self.cache.get(key)
-        if pair is None:
+        constants = self.cache.get(key)
+        if constants is None:
             kept = self.times[self.first_kept:]
             values = kept if self.convention == "noise_at_1" else tuple(1.0 - t for t in kept)
-            factors = np.asarray(values, dtype=dtype).reshape(-1, 1, 1, 1)
+            factors = np.asarray(values, dtype=dtype).reshape(-1, 1)
             times = np.asarray(kept, dtype=dtype)
-            factors.flags.writeable = times.flags.writeable = False
-            pair = self.cache[key] = (factors, times)
-        return pair
+            count = np.asarray(self.keep, dtype=dtype)
+            factors.flags.writeable = times.flags.writeable = count.flags.writeable = False
+            constants = self.cache[key] = (factors, times, count)
+        return constants
 
 
 _PLANS: dict[tuple[Any, Any, Any], _Plan] = {}
@@ -254,13 +257,14 @@ def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool
     and stack to one float32/float64 dtype (stacking promotes as the general path's stack does; 16-bit
     noise takes the general path, which widens it); returns arrays of the input's kind. The kept x_i and
     v_i are each joined once into (K, B, H, D) buffers and every formula then runs once on all K steps, a
-    handful of calls instead of two per step: z = x - f * v with f the (K, 1, 1, 1) factors t_i
+    handful of calls instead of two per step: z = x - f * v with f the (K, 1) factors t_i
     (1 - t_i for noise_at_0) cast to the dtype, as the per-step product casts its Python scalar. The
     variance is :func:`_steps_first_variance`: the same float operations in the same order as the
     per-step formula and :func:`dvac.tail_variance` (elementwise IEEE products and differences, sums
     over K in sequence); tests/test_capture_reference.py compares the bits.
     """
     keep = plan.keep
+    shape = tuple(xs[0].shape)  # (B, H, D)
     if is_torch:
         torch = sys.modules["torch"]
         try:  # stack refuses unequal shapes; numpy() refuses autograd, CUDA and bfloat16 (the general path)
@@ -268,7 +272,6 @@ def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool
         except (RuntimeError, TypeError):
             return None
     else:
-        shape = xs[0].shape
         for a in xs:  # np.concatenate would join unequal batch sizes: one shape, and NumPy's own arrays
             if type(a) is not np.ndarray or a.shape != shape:
                 return None
@@ -276,20 +279,23 @@ def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool
             if type(a) is not np.ndarray or a.shape != shape:
                 return None
         x, v = np.concatenate(xs), np.concatenate(vs)
-        x, v = x.reshape(keep, *shape), v.reshape(keep, *shape)
     # Mixed dtypes were promoted as the general path's stack promotes them (16-bit widened exactly).
     if x.dtype not in _HOST_DTYPES or v.dtype is not x.dtype or x.shape != v.shape:
         return None
     xs.clear()
     vs.clear()
-    factors, times = plan.host_factors(x.dtype)
+    factors, times, count = plan.host_factors(x.dtype)
+    # (K, B*H*D) views of the joined buffers: elementwise the same operations, and NumPy iterates two
+    # dimensions with less set-up per call than four
+    size = x.size // keep
+    x, v = x.reshape(keep, size), v.reshape(keep, size)
     est = np.multiply(v, factors, out=v)
     if plan.convention == "noise_at_1":
         np.subtract(x, est, out=est)
     else:
         np.add(x, est, out=est)
-    variance = _steps_first_variance(est, scratch=x) if with_variance else None
-    estimates, times = est.transpose(1, 0, 2, 3), times.copy()
+    variance = _steps_first_variance(est, shape, scratch=x, count=count) if with_variance else None
+    estimates, times = est.reshape(keep, *shape).transpose(1, 0, 2, 3), times.copy()
     if not is_torch:
         return estimates, variance, times
     wrap = _torch_from_numpy()
@@ -361,28 +367,35 @@ def _stack(arrays: list[Any], xp: Any) -> Any:
     return xp.stack(arrays, axis=1)
 
 
-def _steps_first_variance(est: np.ndarray, scratch: np.ndarray | None = None) -> np.ndarray:
-    """Tail variance (B, H) of NumPy estimates laid out steps first, ``est`` (L, B, H, D).
+def _steps_first_variance(est: np.ndarray, shape: tuple[int, ...], scratch: np.ndarray | None = None,
+                          count: Any = None) -> np.ndarray:
+    """Tail variance (B, H) of NumPy estimates laid out steps first, ``est`` (L, B*H*D), ``shape`` (B, H, D).
 
     np.mean's Python layer is most of its cost at these sizes: the same ufuncs, sums over L in sequence
-    (as NumPy reduces a non-innermost axis), in place where they can be. ``scratch``: an array of est's
-    shape and dtype that may be overwritten (the deviations go there), else one is allocated.
+    (NumPy reduces a non-innermost axis element by element), in place where they can be, the sum over D
+    on a (B*H, D) view (an innermost reduction of D values as on (B, H, D): the same order). ``scratch``:
+    an array of est's shape and dtype that may be overwritten (the deviations go there), else one is
+    allocated. ``count``: L as a 0-d array of est's dtype (the same quotients as the int L), else L.
     """
-    count = est.shape[0]
+    batch, horizon, dims = shape
+    steps = est.shape[0]
+    divisor = steps if count is None else count
     mean = np.add.reduce(est, axis=0)
-    np.divide(mean, count, out=mean)
+    np.divide(mean, divisor, out=mean)
     dev = np.subtract(est, mean, out=scratch)
     np.square(dev, out=dev)
     per_dim = np.add.reduce(dev, axis=0)
-    np.divide(per_dim, count, out=per_dim)
-    return np.add.reduce(per_dim, axis=-1)
+    np.divide(per_dim, divisor, out=per_dim)
+    return np.add.reduce(per_dim.reshape(batch * horizon, dims), axis=1).reshape(batch, horizon)
 
 
 def _variance_of(estimates: Any, xp: Any) -> Any:
     """tail_variance(estimates, L) of exactly the L stacked estimates (B, L, H, D), at least float32."""
     host = host_view(estimates)
     if host is not None and host.dtype in (np.float32, np.float64):  # NumPy, or a CPU torch tensor's view
-        variance = _steps_first_variance(host.transpose(1, 0, 2, 3))
+        batch, steps, horizon, dims = host.shape
+        steps_first = host.transpose(1, 0, 2, 3).reshape(steps, batch * horizon * dims)  # a copy, or a view
+        variance = _steps_first_variance(steps_first, (batch, horizon, dims))
         return variance if host is estimates else _torch_from_numpy()(variance)
     mean = xp.mean(estimates, axis=-3, keepdims=True)
     return xp.sum(xp.mean((estimates - mean) ** 2, axis=-3), axis=-1)
