@@ -148,3 +148,42 @@ def test_steady_path_still_refuses_bad_variances():
         rule.decide(np.full((2, 5), 1e-3))
     with pytest.raises(ValueError, match="num_envs=2"):
         rule.decide(np.full((3, 4), 1e-3))
+
+
+def _steady_tau_with_scalars(window, alpha):
+    """tau (B,) of full windows (B, m, H) by the steady formula in the window's dtype, alpha and m*H passed as
+    the scalars they are (NumPy promotes a Python float to the window's dtype, a NumPy float64 to float64,
+    then the in-place result is cast back)."""
+    b, m, h = window.shape
+    mu = np.add.reduce(window, axis=(1, 2), keepdims=True)
+    np.divide(mu, float(m * h), out=mu)
+    sigma = np.add.reduce((window - mu) ** 2, axis=(1, 2), keepdims=True)
+    np.divide(sigma, float(m * h), out=sigma)
+    np.sqrt(sigma, out=sigma)
+    np.multiply(sigma, alpha, out=sigma)
+    np.add(mu, sigma, out=sigma)
+    return sigma.reshape(b)
+
+
+@pytest.mark.parametrize("alpha", [1.1, np.float64(1.1), np.float32(1.3), 2, np.int64(3)])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_steady_tau_keeps_the_promotion_of_each_kind_of_alpha(alpha, dtype):
+    # The steady path holds alpha, n_min and n_max as 0-d arrays; each must keep the promotion of the scalar
+    # it stands for. Where the public threshold computes in the window's dtype (all but a NumPy float64 or
+    # int64 alpha against a float32 window, which it computes in float64) its bits are the steady ones too.
+    rng = np.random.default_rng(4)
+    rule = dvac.DVAC(alpha=alpha, window=3, n_min=np.int64(2), n_max=np.int32(7), num_envs=4)
+    history = []
+    for step in range(7):
+        v = (rng.lognormal(size=(4, 9)) * 1e-3).astype(dtype)
+        n_exec = rule.decide(v)
+        if step >= 3:
+            window = _ring(history, 3).astype(dtype)  # exact: the float32 values came from float32
+            tau = _steady_tau_with_scalars(window, alpha)
+            assert rule._steady.tau[:, 0].tobytes() == tau.tobytes()
+            public = adaptive_threshold(window, np.full(4, 3), alpha)
+            if public.dtype == dtype:
+                assert public.tobytes() == tau.tobytes()
+            np.testing.assert_array_equal(n_exec, execution_length(v, tau, n_min=2, n_max=7))
+        history.append(v)
+    assert rule._steady is not None

@@ -245,13 +245,14 @@ class DVAC:
         if not _max(host.view(steady.bits), axis=None) < steady.inf_bits:
             if not (host.min() >= 0 and host.max() < np.inf):
                 check_finite(host, non_negative=True)  # raises, naming the first bad entry
-        # tau = mu + alpha * sigma over the full windows (the steady-state formula of _adaptive_tau)
+        # tau = mu + alpha * sigma over the full windows (the steady-state formula of _adaptive_tau), on the
+        # (B, m*H) view of the window: the same sums of each row's m*H values as over axes (1, 2)
         mu, sigma, n_values = steady.mu, steady.sigma, steady.n_values
-        np.add.reduce(window, axis=(1, 2), out=mu, keepdims=True)
+        np.add.reduce(steady.flat, axis=1, out=mu)
         np.divide(mu, n_values, out=mu)
-        dev = np.subtract(window, mu, out=steady.scratch)
+        dev = np.subtract(steady.flat, steady.mu_column, out=steady.scratch)
         np.square(dev, out=dev)
-        np.add.reduce(dev, axis=(1, 2), out=sigma, keepdims=True)
+        np.add.reduce(dev, axis=1, out=sigma)
         np.divide(sigma, n_values, out=sigma)
         np.sqrt(sigma, out=sigma)
         np.multiply(sigma, steady.alpha, out=sigma)
@@ -439,19 +440,31 @@ class _Steady:
         self.bits = np.dtype(f"u{window.dtype.itemsize}") if window.dtype in (np.float32, np.float64) else None
         if self.bits is None:
             return
-        self.scratch = np.empty_like(window)  # (B, m, H) deviations
-        self.mu = np.empty((b, 1, 1), dtype=window.dtype)
-        self.sigma = np.empty((b, 1, 1), dtype=window.dtype)  # becomes tau in place
-        self.tau = self.sigma.reshape(b, 1)  # a view: tau per row, against V (B, H)
+        self.flat = window.reshape((b, m * horizon), copy=False)  # a view (a copy would go stale: refused)
+        self.scratch = np.empty_like(self.flat)  # (B, m*H) deviations
+        self.mu = np.empty(b, dtype=window.dtype)
+        self.mu_column = self.mu.reshape(b, 1)  # views, against the (B, m*H) window and V (B, H)
+        self.sigma = np.empty(b, dtype=window.dtype)  # becomes tau in place
+        self.tau = self.sigma.reshape(b, 1)
         self.high = np.empty((b, horizon + 1), dtype=bool)  # V > tau, and a sentinel True at index H
         self.high[:, horizon] = True  # "no high index" reads as H (as lengths_host)
         self.high_part = self.high[:, :horizon]
         self.slots = [window[:, j] for j in range(m)]  # the views the whole batch writes in turn
-        self.n_values = float(m * horizon)
-        self.alpha = alpha
-        self.n_min = n_min
-        self.n_max = None if n_max is None or n_max >= horizon else n_max
+        # The constants as 0-d arrays (NumPy converts a Python scalar on every call): each of the dtype the
+        # scalar itself would take against the window (NumPy's promotion of a Python float is to the
+        # window's dtype, of a NumPy float64 to float64), so the products and quotients keep their bits.
+        self.n_values = _operand(float(m * horizon), window.dtype)
+        self.alpha = _operand(alpha, window.dtype)
+        self.n_min = _operand(int(n_min), np.dtype(np.intp))
+        self.n_max = None if n_max is None or n_max >= horizon else _operand(int(n_max), np.dtype(np.intp))
         self.inf_bits = np.array(np.inf, dtype=window.dtype).view(self.bits)[()]
+
+
+def _operand(value: Any, dtype: np.dtype) -> np.ndarray:
+    """``value`` as a read-only 0-d array of the dtype NumPy gives ``value`` against an array of ``dtype``."""
+    operand = np.asarray(value, dtype=np.result_type(dtype, value))
+    operand.flags.writeable = False
+    return operand
 
 
 def _same_framework(a: type, b: type) -> bool:
