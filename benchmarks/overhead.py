@@ -14,7 +14,7 @@ measures (NumPy, tracemalloc) the peak bytes the capture holds beyond the plain 
 L*B*H*D values.
 
 ``--compare-ref REV`` also times the capture and decision of an earlier commit (``src/dvac/sampler.py`` and
-``src/dvac/rule.py`` as git holds them at REV, loaded beside today's modules) in the same rotation, so the
+``src/dvac/rule.py`` as git holds them at REV, loaded beside today's modules) in the same rounds, so the
 before and after columns come from one run on one machine, and checks that both return the same bits.
 
 Run: ``python benchmarks/overhead.py [--repeats 300] [--compare-ref REV]``. On a shared machine the numbers
@@ -135,9 +135,11 @@ def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[...,
             ref: types.SimpleNamespace | None = None, clock: Callable[[], float] = time.perf_counter) -> dict[str, float]:
     """Median plain time, median paired (capture + decide - plain) difference and the A/A noise floor.
 
-    Three calls per round in a rotating order (plain, a second plain, captured; a fourth, the reference's
-    capture, with ``ref``): the floor is the median paired difference of the two identical plain calls, the
-    resolution of the difference column.
+    Three calls per round (plain, a second plain, captured; a fourth, the reference's capture, with ``ref``),
+    in an order drawn afresh each round (seeded): the floor is the median paired difference of the two
+    identical plain calls, the resolution of the difference column. A fixed rotation would not do: a call
+    that always follows the same other one runs on its warm or its cold caches (measured: an A/A floor of
+    -35 us and a 13 us gap between two copies of one capture, torch, trivial field, loaded machine).
     """
     rule = dvac.DVAC(alpha=2.0)
 
@@ -160,8 +162,10 @@ def measure(velocity: Callable[[Any, Any], Any], noise: Any, full: Callable[...,
             fn()
     spent_all: dict[str, list[float]] = {name: [] for name, _ in calls}
     n = len(calls)
-    for r in range(repeats):  # rotate which call goes first, so drift hits all alike
-        for name, fn in calls[r % n:] + calls[:r % n]:
+    order = np.random.default_rng(0)
+    for _ in range(repeats):  # a fresh order each round: drift and cache effects hit every call alike
+        for j in order.permutation(n):
+            name, fn = calls[j]
             t0 = clock()
             fn()
             spent_all[name].append(clock() - t0)
