@@ -65,7 +65,9 @@ def _result(actions: Any, estimates: Any, times: Any, variance: Any, nfe: int) -
     """``SampleResult(...)`` for the hot path: the frozen dataclass's fields set as its ``__init__`` sets them,
     without its five ``object.__setattr__`` calls (the instance is frozen alike afterwards)."""
     result = object.__new__(SampleResult)
-    result.__dict__.update(actions=actions, estimates=estimates, times=times, variance=variance, nfe=nfe)
+    fields = result.__dict__
+    fields["actions"], fields["estimates"], fields["times"] = actions, estimates, times
+    fields["variance"], fields["nfe"] = variance, nfe
     return result
 
 
@@ -106,12 +108,14 @@ def sample(
     """
     plan = _plan(num_steps, tail, convention)  # validated and cached: the per-call checks cost ~0.3 us
     times, first_kept = plan.times, plan.first_kept
-    try:
-        xp = namespace_of(noise)
-    except TypeError:
-        raise ValueError(
-            f"noise must be a NumPy, torch or JAX array of shape (B, H, D), got {type(noise).__name__}"
-        ) from None
+    on_host = type(noise) is np.ndarray  # NumPy's own full: the Array API wrapper costs more than it does
+    if not on_host:  # an ndarray is an array: its namespace is looked up only where the general path needs it
+        try:
+            namespace_of(noise)
+        except TypeError:
+            raise ValueError(
+                f"noise must be a NumPy, torch or JAX array of shape (B, H, D), got {type(noise).__name__}"
+            ) from None
     if noise.ndim != 3:
         raise ValueError(f"noise must have shape (B, H, D), got noise.shape={tuple(noise.shape)}")
     if not real_dtype(noise.dtype):  # bool noise would integrate from 0/1 corners, complex from a plane
@@ -122,8 +126,7 @@ def sample(
     kept_x: list[Any] = []  # without: the tail's x_i and v_i (references, no work per step)
     kept_v: list[Any] = []
     x = noise
-    on_host = type(noise) is np.ndarray  # NumPy's own full: the Array API wrapper costs more than it does
-    is_torch = type(noise).__module__ == "torch"
+    is_torch = not on_host and type(noise).__module__ == "torch"
     new_full = getattr(noise, "new_full", None) if is_torch else None
     dev = None if on_host or new_full is not None else device(noise)
     host_dtype = noise.dtype if on_host else _torch_host_dtype(noise.dtype) if is_torch and noise.is_cpu else None
@@ -146,6 +149,7 @@ def sample(
                 estimates, variance, kept_times = host
                 return _result(x, estimates, kept_times, variance, num_steps)
         times = ()  # integrated: the general capture below takes the kept steps
+    xp = namespace_of(noise)
     for i, t in enumerate(times):
         if on_host:
             t_batch = np.full((batch,), t, dtype=noise.dtype)
