@@ -230,14 +230,15 @@ class DVAC:
         it applies only to NumPy or CPU-torch variances of exactly the window's (B, H), dtype and framework.
         """
         window = self._host
-        if type(variance) is not self._kind:
+        kind = type(variance)
+        if kind is not self._kind:
             return None
-        host = host_view(variance)
-        if host is None or host.dtype is not window.dtype or host.shape != (window.shape[0], window.shape[2]):
-            return None
+        host = variance if kind is np.ndarray else host_view(variance)
         steady = self._steady
         if steady is None or steady.window is not window:
             steady = self._steady = _Steady(window, self.alpha, self.n_min, self.n_max)
+        if host is None or host.dtype is not window.dtype or host.shape != steady.shape:
+            return None
         if steady.bits is None:  # an integer window: the general path forms its float mean and deviations
             return None
         # Every finite value >= +0.0 has its bit pattern below +inf's, read as an unsigned integer; NaN,
@@ -270,7 +271,7 @@ class DVAC:
             self._next += 1
             self._next %= window.shape[1]
         else:
-            np.copyto(steady.slots[slot], host)
+            steady.slots[slot][...] = host  # one dtype: a plain copy (np.copyto adds a Python wrapper)
             slot = (slot + 1) % window.shape[1]
             self._next.fill(slot)
             self._steady_slot = slot
@@ -436,6 +437,7 @@ class _Steady:
     def __init__(self, window: np.ndarray, alpha: float, n_min: int, n_max: int | None) -> None:
         b, m, horizon = window.shape
         self.window = window  # the window these buffers fit (a new window array makes a new _Steady)
+        self.shape = (b, horizon)  # the variances it takes
         # the unsigned integer type of the float's bits, for the finite check; None: not a float window
         self.bits = np.dtype(f"u{window.dtype.itemsize}") if window.dtype in (np.float32, np.float64) else None
         if self.bits is None:
