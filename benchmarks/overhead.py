@@ -17,7 +17,10 @@ L*B*H*D values.
 ``src/dvac/rule.py`` as git holds them at REV, loaded beside today's modules) in the same rounds, so the
 before and after columns come from one run on one machine, and checks that both return the same bits.
 
-Run: ``python benchmarks/overhead.py [--repeats 300] [--compare-ref REV]``. On a shared machine the numbers
+``--breakdown`` times instead sample() and decide() alone and the unit costs of the NumPy and torch calls
+they make at these shapes: what the fixed cost is made of.
+
+Run: ``python benchmarks/overhead.py [--repeats 300] [--compare-ref REV] [--breakdown]``. On a shared machine the numbers
 are contaminated: compare the columns of one run only.
 """
 
@@ -206,6 +209,75 @@ def memory_line() -> str:
             f"(all M estimates would be {M * B * H * D * noise.itemsize} bytes)")
 
 
+UNIT_REPEATS = 10
+
+
+def _repeated(fn: Callable[[], Any]) -> Callable[[], None]:
+    def calls() -> None:
+        for _ in range(UNIT_REPEATS):
+            fn()
+
+    return calls
+
+
+def breakdown(repeats: int, clock: Callable[[], float]) -> None:
+    """Print what the fixed cost is made of: sample() and decide() alone, and the unit costs of the calls they
+    make at these shapes (trivial field), each the median over ``repeats`` rounds in a fresh order each round."""
+    rng = np.random.default_rng(0)
+    noise = rng.normal(size=(B, H, D)).astype(np.float32)
+    noise_t = torch.from_numpy(noise.copy())
+    steps = [rng.normal(size=(B, H, D)).astype(np.float32) for _ in range(L)]
+    steps_t = [torch.from_numpy(a) for a in steps]
+    flat = np.concatenate(steps).reshape(L, B * H * D)
+    per_dim = flat[0].reshape(B * H, D).copy()
+    scratch, small, deviations = np.empty_like(steps[0]), np.empty(B * H, dtype=np.float32), np.empty_like(flat)
+    window = rng.random((B, 5 * H)).astype(np.float32)
+    rules = {"numpy": dvac.DVAC(alpha=2.0), "torch": dvac.DVAC(alpha=2.0)}
+    variances = {"numpy": dvac.sample(lambda x, t: 0.5 * x, noise, M, tail=L).variance,
+                 "torch": dvac.sample(lambda x, t: 0.5 * x, noise_t, M, tail=L).variance}
+    for fw, rule in rules.items():
+        for _ in range(10):  # the window fills: the steady decision is timed
+            rule.decide(variances[fw])
+    numpy_calls: dict[str, Callable[[], Any]] = {
+        "plain Euler loop (M steps, np.full per step)": lambda: plain_euler(lambda x, t: 0.5 * x, noise, M, np.full),
+        "dvac.sample(tail=L)": lambda: dvac.sample(lambda x, t: 0.5 * x, noise, M, tail=L),
+        "DVAC.decide (steady)": lambda: rules["numpy"].decide(variances["numpy"]),
+        "unit: np.add(a, b, out=c), (B, H, D)": _repeated(lambda: np.add(steps[0], steps[1], out=scratch)),
+        "unit: np.subtract(a, b, out=c), (L, B*H*D) - (B*H*D,)": _repeated(lambda: np.subtract(flat, flat[0], out=deviations)),
+        "unit: np.add.reduce over L, (L, B*H*D)": _repeated(lambda: np.add.reduce(flat, axis=0)),
+        "unit: np.add.reduce over D, (B*H, D)": _repeated(lambda: np.add.reduce(per_dim, axis=1, out=small)),
+        "unit: np.add.reduce over m*H, (B, m*H)": _repeated(lambda: np.add.reduce(window, axis=1)),
+        "unit: np.concatenate of L (B, H, D)": _repeated(lambda: np.concatenate(steps)),
+        "unit: np.full((B,), t), float32": _repeated(lambda: np.full((B,), 0.5, dtype=np.float32)),
+    }
+    torch_calls: dict[str, Callable[[], Any]] = {
+        "plain Euler loop (M steps, torch.full per step)": lambda: plain_euler(lambda x, t: 0.5 * x, noise_t, M,
+                                                                                  torch.full),
+        "dvac.sample(tail=L)": lambda: dvac.sample(lambda x, t: 0.5 * x, noise_t, M, tail=L),
+        "DVAC.decide (steady)": lambda: rules["torch"].decide(variances["torch"]),
+        "unit: torch.stack of L (B, H, D) + .numpy()": _repeated(lambda: torch.stack(steps_t).numpy()),
+        "unit: tensor.numpy()": _repeated(lambda: noise_t.numpy()),
+        "unit: torch.from_numpy": _repeated(lambda: torch.from_numpy(noise)),
+    }
+    print(f"breakdown (B={B} H={H} D={D} M={M} L={L}, trivial field; per framework, the median of {repeats} rounds "
+          f"in a fresh order; a unit is timed over {UNIT_REPEATS} calls in a row, warm: a floor of its cost in situ)")
+    for framework, calls in (("NumPy", numpy_calls), ("torch", torch_calls)):
+        names = list(calls)
+        for _ in range(max(10, repeats // 10)):
+            for name in names:
+                calls[name]()
+        spent: dict[str, list[float]] = {name: [] for name in names}
+        order = np.random.default_rng(1)
+        for _ in range(repeats):
+            for j in order.permutation(len(names)):
+                t0 = clock()
+                calls[names[j]]()
+                spent[names[j]].append(clock() - t0)
+        for name in names:
+            per_call = np.median(spent[name]) / (UNIT_REPEATS if name.startswith("unit") else 1)
+            print(f"  {framework:5s} {name:56s} {per_call * 1e6:8.2f} us")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--repeats", type=int, default=300, help="timed calls per method and case (default 300)")
@@ -218,10 +290,17 @@ def main() -> None:
                         help="wall: time.perf_counter (default; on a quiet machine); cpu: time.process_time, this "
                              "process's CPU time, which a machine loaded by others inflates less (it still "
                              "shares caches and memory bandwidth with them)")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="instead: time sample() and decide() alone and the unit costs of the calls they make")
     args = parser.parse_args()
     clock = time.perf_counter if args.clock == "wall" else time.process_time
     if args.repeats < 1:
         parser.error(f"--repeats must be >= 1, got {args.repeats}")
+    if args.breakdown:
+        torch.set_num_threads(args.threads)
+        with torch.inference_mode():
+            breakdown(args.repeats, clock)
+        return
     before_code = None if args.compare_ref is None else load_reference(args.compare_ref)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
