@@ -187,3 +187,20 @@ def test_steady_tau_keeps_the_promotion_of_each_kind_of_alpha(alpha, dtype):
             np.testing.assert_array_equal(n_exec, execution_length(v, tau, n_min=2, n_max=7))
         history.append(v)
     assert rule._steady is not None
+
+
+def test_a_strided_window_decides_like_a_contiguous_one():
+    # The steady path sums the window through a (B, m*H) view, which only a C-contiguous window has (a reshaped
+    # copy would miss the window's later writes): any other layout is decided by the general path, alike.
+    rng = np.random.default_rng(12)
+    contiguous, strided = dvac.DVAC(window=2), dvac.DVAC(window=2)
+    for _ in range(3):
+        v = rng.lognormal(size=(3, 6)) * 1e-3
+        contiguous.decide(v)
+        strided.decide(v)
+    strided._host = np.asfortranarray(strided._host)
+    assert strided._full and not strided._host.flags.c_contiguous
+    for step in range(6):  # a growing scale: a threshold from stale values would cut every chunk at once
+        v = rng.lognormal(size=(3, 6)) * 1e-3 * 4.0**step
+        np.testing.assert_array_equal(strided.decide(v), contiguous.decide(v))
+    np.testing.assert_array_equal(strided._window, contiguous._window)

@@ -239,7 +239,7 @@ class DVAC:
             steady = self._steady = _Steady(window, self.alpha, self.n_min, self.n_max)
         if host is None or host.dtype is not window.dtype or host.shape != steady.shape:
             return None
-        if steady.bits is None:  # an integer window: the general path forms its float mean and deviations
+        if steady.bits is None:  # an integer (or strided) window: the general path forms its float mean and deviations
             return None
         # Every finite value >= +0.0 has its bit pattern below +inf's, read as an unsigned integer; NaN,
         # infinities and negatives (-0.0 too, which the full check accepts) at or above it: one reduction.
@@ -438,11 +438,14 @@ class _Steady:
         b, m, horizon = window.shape
         self.window = window  # the window these buffers fit (a new window array makes a new _Steady)
         self.shape = (b, horizon)  # the variances it takes
-        # the unsigned integer type of the float's bits, for the finite check; None: not a float window
-        self.bits = np.dtype(f"u{window.dtype.itemsize}") if window.dtype in (np.float32, np.float64) else None
+        # the unsigned integer type of the float's bits, for the finite check; None: not a float window, or
+        # not a C-contiguous one (the (B, m*H) view below would be a copy, which the window's writes miss):
+        # the general path decides
+        floats = window.dtype in (np.float32, np.float64) and window.flags.c_contiguous
+        self.bits = np.dtype(f"u{window.dtype.itemsize}") if floats else None
         if self.bits is None:
             return
-        self.flat = window.reshape((b, m * horizon), copy=False)  # a view (a copy would go stale: refused)
+        self.flat = window.reshape(b, m * horizon)  # a view of the C-contiguous window
         self.scratch = np.empty_like(self.flat)  # (B, m*H) deviations
         self.mu = np.empty(b, dtype=window.dtype)
         self.mu_column = self.mu.reshape(b, 1)  # views, against the (B, m*H) window and V (B, H)
