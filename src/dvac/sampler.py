@@ -260,8 +260,8 @@ def _host_capture(xs: list[Any], vs: list[Any], plan: _Plan, with_variance: bool
     Applies to NumPy arrays and CPU torch tensors outside autograd whose kept x_i (and v_i) have one shape
     and stack to one float32/float64 dtype (stacking promotes as the general path's stack does; 16-bit
     noise takes the general path, which widens it); returns arrays of the input's kind. The kept x_i and
-    v_i are each joined once into (K, B, H, D) buffers and every formula then runs once on all K steps, a
-    handful of calls instead of two per step: z = x - f * v with f the (K, 1) factors t_i
+    v_i are each joined once into a buffer, read as (K, B*H*D), and every formula then runs once on all K
+    steps, a handful of calls instead of two per step: z = x - f * v with f the (K, 1) factors t_i
     (1 - t_i for noise_at_0) cast to the dtype, as the per-step product casts its Python scalar. The
     variance is :func:`_steps_first_variance`: the same float operations in the same order as the
     per-step formula and :func:`dvac.tail_variance` (elementwise IEEE products and differences, sums
