@@ -230,28 +230,30 @@ class DVAC:
         it applies only to NumPy or CPU-torch variances of exactly the window's (B, H), dtype and framework.
         """
         window = self._host
-        if type(variance) is not self._kind:
+        kind = type(variance)
+        if kind is not self._kind:
             return None
-        host = host_view(variance)
-        if host is None or host.dtype is not window.dtype or host.shape != (window.shape[0], window.shape[2]):
-            return None
+        host = variance if kind is np.ndarray else host_view(variance)
         steady = self._steady
         if steady is None or steady.window is not window:
             steady = self._steady = _Steady(window, self.alpha, self.n_min, self.n_max)
-        if steady.bits is None:  # an integer window: the general path forms its float mean and deviations
+        if host is None or host.dtype is not window.dtype or host.shape != steady.shape:
+            return None
+        if steady.bits is None:  # an integer (or strided) window: the general path forms its float mean and deviations
             return None
         # Every finite value >= +0.0 has its bit pattern below +inf's, read as an unsigned integer; NaN,
         # infinities and negatives (-0.0 too, which the full check accepts) at or above it: one reduction.
         if not _max(host.view(steady.bits), axis=None) < steady.inf_bits:
             if not (host.min() >= 0 and host.max() < np.inf):
                 check_finite(host, non_negative=True)  # raises, naming the first bad entry
-        # tau = mu + alpha * sigma over the full windows (the steady-state formula of _adaptive_tau)
+        # tau = mu + alpha * sigma over the full windows (the steady-state formula of _adaptive_tau), on the
+        # (B, m*H) view of the window: the same sums of each row's m*H values as over axes (1, 2)
         mu, sigma, n_values = steady.mu, steady.sigma, steady.n_values
-        np.add.reduce(window, axis=(1, 2), out=mu, keepdims=True)
+        np.add.reduce(steady.flat, axis=1, out=mu)
         np.divide(mu, n_values, out=mu)
-        dev = np.subtract(window, mu, out=steady.scratch)
+        dev = np.subtract(steady.flat, steady.mu_column, out=steady.scratch)
         np.square(dev, out=dev)
-        np.add.reduce(dev, axis=(1, 2), out=sigma, keepdims=True)
+        np.add.reduce(dev, axis=1, out=sigma)
         np.divide(sigma, n_values, out=sigma)
         np.sqrt(sigma, out=sigma)
         np.multiply(sigma, steady.alpha, out=sigma)
@@ -269,7 +271,7 @@ class DVAC:
             self._next += 1
             self._next %= window.shape[1]
         else:
-            np.copyto(steady.slots[slot], host)
+            steady.slots[slot][...] = host  # one dtype: a plain copy (np.copyto adds a Python wrapper)
             slot = (slot + 1) % window.shape[1]
             self._next.fill(slot)
             self._steady_slot = slot
@@ -435,23 +437,39 @@ class _Steady:
     def __init__(self, window: np.ndarray, alpha: float, n_min: int, n_max: int | None) -> None:
         b, m, horizon = window.shape
         self.window = window  # the window these buffers fit (a new window array makes a new _Steady)
-        # the unsigned integer type of the float's bits, for the finite check; None: not a float window
-        self.bits = np.dtype(f"u{window.dtype.itemsize}") if window.dtype in (np.float32, np.float64) else None
+        self.shape = (b, horizon)  # the variances it takes
+        # the unsigned integer type of the float's bits, for the finite check; None: not a float window, or
+        # not a C-contiguous one (the (B, m*H) view below would be a copy, which the window's writes miss):
+        # the general path decides
+        floats = window.dtype in (np.float32, np.float64) and window.flags.c_contiguous
+        self.bits = np.dtype(f"u{window.dtype.itemsize}") if floats else None
         if self.bits is None:
             return
-        self.scratch = np.empty_like(window)  # (B, m, H) deviations
-        self.mu = np.empty((b, 1, 1), dtype=window.dtype)
-        self.sigma = np.empty((b, 1, 1), dtype=window.dtype)  # becomes tau in place
-        self.tau = self.sigma.reshape(b, 1)  # a view: tau per row, against V (B, H)
+        self.flat = window.reshape(b, m * horizon)  # a view of the C-contiguous window
+        self.scratch = np.empty_like(self.flat)  # (B, m*H) deviations
+        self.mu = np.empty(b, dtype=window.dtype)
+        self.mu_column = self.mu.reshape(b, 1)  # views, against the (B, m*H) window and V (B, H)
+        self.sigma = np.empty(b, dtype=window.dtype)  # becomes tau in place
+        self.tau = self.sigma.reshape(b, 1)
         self.high = np.empty((b, horizon + 1), dtype=bool)  # V > tau, and a sentinel True at index H
         self.high[:, horizon] = True  # "no high index" reads as H (as lengths_host)
         self.high_part = self.high[:, :horizon]
         self.slots = [window[:, j] for j in range(m)]  # the views the whole batch writes in turn
-        self.n_values = float(m * horizon)
-        self.alpha = alpha
-        self.n_min = n_min
-        self.n_max = None if n_max is None or n_max >= horizon else n_max
+        # The constants as 0-d arrays (NumPy converts a Python scalar on every call): each of the dtype the
+        # scalar itself would take against the window (NumPy's promotion of a Python float is to the
+        # window's dtype, of a NumPy float64 to float64), so the products and quotients keep their bits.
+        self.n_values = _operand(float(m * horizon), window.dtype)
+        self.alpha = _operand(alpha, window.dtype)
+        self.n_min = _operand(int(n_min), np.dtype(np.intp))
+        self.n_max = None if n_max is None or n_max >= horizon else _operand(int(n_max), np.dtype(np.intp))
         self.inf_bits = np.array(np.inf, dtype=window.dtype).view(self.bits)[()]
+
+
+def _operand(value: Any, dtype: np.dtype) -> np.ndarray:
+    """``value`` as a read-only 0-d array of the dtype NumPy gives ``value`` against an array of ``dtype``."""
+    operand = np.asarray(value, dtype=np.result_type(dtype, value))
+    operand.flags.writeable = False
+    return operand
 
 
 def _same_framework(a: type, b: type) -> bool:
