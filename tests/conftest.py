@@ -27,6 +27,7 @@ FILE_COST_S: dict[str, float] = {
     "tests/bench/test_resume.py": 40.0,
     "tests/bench/test_report.py": 40.0,
     "tests/bench/test_processes.py": 30.0,
+    "tests/bench/test_runner_graph.py": 30.0,
     "tests/bench/test_reproducibility.py": 25.0,
     "tests/bench/test_data.py": 20.0,
     "tests/bench/test_process_batch.py": 15.0,

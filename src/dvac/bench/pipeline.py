@@ -9,6 +9,10 @@ The one place evaluation is orchestrated, for ``dvac bench`` (:func:`run_bench`)
     -> the runner runs each unit: episodes/<unit>.jsonl, one line per episode     evaluate.run_unit
     -> run.json (timings) -> summary.json (+ report.md, report.html)              analysis, report
 
+With several workers (and a runner that runs a :class:`~dvac.bench.runner.JobGraph`), ``dvac bench``
+trains and evaluates in one pool (:func:`train_and_evaluate`): run.json's plan is written before training,
+and a case's units start as soon as its checkpoint is done, while other policies still train.
+
 Every stage reuses what is finished (a dataset, a checkpoint, recorded episodes) unless told to redo it,
 so an interrupted run resumes where it stopped. The directory's layout is :mod:`dvac.rundir`'s.
 """
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import platform
@@ -24,7 +29,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dvac.execution import MethodSpec, parse_method
 from dvac.records import package_versions, read_jsonl
@@ -36,6 +41,10 @@ from .presets import PRESETS, BenchPreset, get_preset
 from .progress import EpisodeProgress
 from .runner import Runner, make_runner
 
+if TYPE_CHECKING:
+    from .runner import JobGraph
+    from .train.jobs import TrainJob
+
 __all__ = [
     "BenchPreset",
     "PRESETS",
@@ -43,6 +52,10 @@ __all__ = [
     "run_bench",
     "run_eval",
     "plan_eval",
+    "training_jobs",
+    "train_policies",
+    "train_and_evaluate",
+    "job_graph",
     "check_methods",
     "check_writable",
     "prepare_units",
@@ -107,6 +120,40 @@ def prepare_data(
     return out
 
 
+def training_jobs(
+    preset: BenchPreset, run_dir: Path, datasets: dict[str, Path], *, redo: bool = False, progress: bool = True
+) -> tuple[list[TrainJob], dict[tuple[str, int], Path]]:
+    """The preset's training jobs (one per task, or one multi-task policy, per training seed) and
+    (task, train seed) -> checkpoint directory."""
+    from .train.jobs import TrainJob
+
+    checkpoints: dict[tuple[str, int], Path] = {}
+    groups: list[tuple[str | None, list[str]]] = (
+        [(None, list(preset.tasks))] if preset.multitask else [(t, [t]) for t in preset.tasks]
+    )
+    jobs: list[TrainJob] = []
+    for group_task, tasks in groups:
+        for seed in preset.train_seeds:
+            name = _checkpoint_name(group_task, seed)
+            path = run_dir / "checkpoints" / name
+            jobs.append(TrainJob(name=name, datasets=tuple(str(datasets[t]) for t in tasks), out_dir=str(path),
+                                 num_steps=preset.num_steps, policy=dict(preset.policy),
+                                 train_preset=preset.train_preset, train={**preset.train, "seed": seed},
+                                 overwrite=redo, progress=progress))
+            _log(f"training {name} on {', '.join(tasks)}: {path}")
+            for t in tasks:
+                checkpoints[(t, seed)] = path
+    return jobs, checkpoints
+
+
+def _log_trained(r: dict[str, Any]) -> None:
+    _log(
+        f"  {r['name']} {'reused' if r['reused'] else 'trained'} ({r['frames']} frames of "
+        f"{', '.join(r['tasks'])}, {r['num_threads']} thread(s)): final loss {r['final_loss']:.4f}, "
+        f"{r['samples_per_s']:.0f} samples/s, {r['num_parameters'] / 1e6:.2f}M parameters"
+    )
+
+
 def train_policies(
     preset: BenchPreset,
     run_dir: Path,
@@ -121,37 +168,88 @@ def train_policies(
     One torch thread per policy (:data:`~dvac.bench.train.jobs.JOB_THREADS`); with a ``runner`` the
     policies train in parallel as its work units (local processes, Ray tasks), else one after another here.
     """
-    from .train.jobs import TrainJob, run_train_job
+    from .train.jobs import run_train_job
 
-    checkpoints: dict[tuple[str, int], Path] = {}
-    groups: list[tuple[str | None, list[str]]] = (
-        [(None, list(preset.tasks))] if preset.multitask else [(t, [t]) for t in preset.tasks]
-    )
-    jobs: list[tuple[TrainJob, list[str]]] = []
-    parallel = runner is not None and len(groups) * len(preset.train_seeds) > 1
-    for group_task, tasks in groups:
-        for seed in preset.train_seeds:
-            name = _checkpoint_name(group_task, seed)
-            path = run_dir / "checkpoints" / name
-            jobs.append((TrainJob(name=name, datasets=tuple(str(datasets[t]) for t in tasks), out_dir=str(path),
-                                  num_steps=preset.num_steps, policy=dict(preset.policy),
-                                  train_preset=preset.train_preset, train={**preset.train, "seed": seed},
-                                  overwrite=redo, progress=progress and not parallel), tasks))
-            _log(f"training {name} on {', '.join(tasks)}: {path}")
-            for t in tasks:
-                checkpoints[(t, seed)] = path
-    by_name = {job.name: tasks for job, tasks in jobs}
+    groups = 1 if preset.multitask else len(preset.tasks)
+    parallel = runner is not None and groups * len(preset.train_seeds) > 1
+    jobs, checkpoints = training_jobs(preset, run_dir, datasets, redo=redo, progress=progress and not parallel)
     if parallel:
-        results = (result for _, result in runner.run(run_train_job, [job for job, _ in jobs]))
+        results = (result for _, result in runner.run(run_train_job, jobs))
     else:
-        results = (run_train_job(job) for job, _ in jobs)
+        results = (run_train_job(job) for job in jobs)
     for r in results:
-        _log(
-            f"  {r['name']} {'reused' if r['reused'] else 'trained'} ({r['frames']} frames of "
-            f"{', '.join(by_name[r['name']])}, {r['num_threads']} thread(s)): final loss {r['final_loss']:.4f}, "
-            f"{r['samples_per_s']:.0f} samples/s, {r['num_parameters'] / 1e6:.2f}M parameters"
-        )
+        _log_trained(r)
     return checkpoints
+
+
+def job_graph(jobs: Sequence[TrainJob], units: Sequence[WorkUnit], *, after_all_training: bool = False,
+              check: bool = True) -> JobGraph:
+    """The graph :func:`train_and_evaluate` runs: the training jobs (rank 0, in order), then the units in
+    :func:`schedule`'s order (rank 1), each needing the job that trains its checkpoint.
+
+    ``after_all_training``: each unit needs every training job instead, i.e. all training, then all
+    evaluation (what a run does without ``run_graph``), for comparing the two on the same durations
+    (:func:`~dvac.bench.runner.simulate`). ``check``: refuse a unit's stale episodes when it is taken
+    (off for a simulation, which reads no files).
+    """
+    from .runner import JobGraph
+    from .train.jobs import run_train_job
+
+    graph = JobGraph()
+    trained = {job.out_dir: graph.add(job.name, run_train_job, job, rank=0) for job in jobs}
+    for unit in schedule(units):
+        if unit.checkpoint not in trained:
+            raise ValueError(f"unit {unit.key} evaluates checkpoint {unit.checkpoint!r}, which no training job "
+                             f"writes (jobs write {sorted(trained)})")
+        graph.add(unit.key, run_unit, unit, needs=tuple(trained.values()) if after_all_training
+                  else (trained[unit.checkpoint],), rank=1,
+                  check=functools.partial(prepare_units, [unit]) if check else None)
+    return graph
+
+
+def train_and_evaluate(
+    preset: BenchPreset,
+    run_dir: Path,
+    datasets: dict[str, Path],
+    runner: Runner,
+    *,
+    redo: bool = False,
+    progress: bool = True,
+) -> tuple[list[WorkUnit], list[dict[str, Any]]]:
+    """Training and evaluation as one :class:`~dvac.bench.runner.JobGraph` on ``runner`` (its ``run_graph``).
+
+    A case's units become ready when its checkpoint is done; a free worker takes a ready training job first
+    (they are long and gate everything after them), else the dearest ready unit (:func:`schedule`). So
+    with more trainings than workers, a worker whose training finished evaluates that case while the
+    others still train, instead of idling until the last training ends. Nothing a result depends on
+    changes: each training job is the same one-thread job, each unit's episodes are its own whatever runs
+    beside it, and finished checkpoints and episodes are reused. A unit's recorded episodes are checked
+    against its fingerprint (which hashes the checkpoint) just before it starts; a stale file refuses
+    that unit and is raised, as :class:`~dvac.bench.fingerprint.StaleEpisodesError`, after the rest.
+
+    Writes run.json's plan first. Returns the units and each job's timing (``name``, ``kind``:
+    ``train``/``eval``, ``start_s``, ``end_s``: wall seconds since the first job started).
+    """
+    from .train.jobs import run_train_job
+
+    jobs, checkpoints = training_jobs(preset, run_dir, datasets, redo=redo, progress=False)
+    units = evaluation_units(preset, run_dir, checkpoints)
+    if redo:
+        prepare_units(units, redo=True)
+    write_run_manifest(run_dir, "bench", preset, units)
+    graph = job_graph(jobs, units)
+    _log(
+        f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with "
+        f"{getattr(runner, 'num_workers', '?')} worker(s) as their policies finish: {run_dir / 'episodes'}"
+    )
+    with EpisodeProgress(units, progress):
+        for job, result in runner.run_graph(graph):
+            if job.fn is run_train_job:
+                _log_trained(result)
+    timings = [{"name": j.name, "kind": "train" if j.fn is run_train_job else "eval",
+                "start_s": round(j.start_s, 3), "end_s": round(j.end_s, 3)}
+               for j in graph.jobs if j.start_s is not None and j.end_s is not None]
+    return units, timings
 
 
 def check_methods(methods: Sequence[str], *, chunk_size: int, num_steps: int, latency_steps: int) -> list[MethodSpec]:
@@ -329,24 +427,34 @@ def _run_bench(preset: BenchPreset, run_dir: Path, *, n_workers: int, runner: Ru
     # One session for every stage (a Ray runner starts its cluster once); training runs on the same runner.
     session = getattr(runner, "session", None)
     stage_s: dict[str, float] = {}  # wall time per stage of this invocation (a resumed stage counts its rest)
+    extra: dict[str, Any] = {}
     with session() if session is not None else contextlib.nullcontext():
         mark = time.time()
         datasets = prepare_data(preset, run_dir, redo=redo, progress=progress)
         stage_s["data"], mark = time.time() - mark, time.time()
-        checkpoints = train_policies(preset, run_dir, datasets, redo=redo, progress=progress,
-                                     runner=runner if n_workers > 1 else None)
-        stage_s["train"], mark = time.time() - mark, time.time()
-        units = evaluation_units(preset, run_dir, checkpoints)
-        prepare_units(units, redo=redo)
-        write_run_manifest(run_dir, "bench", preset, units)
-        _log(
-            f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with {n_workers} "
-            f"worker(s): {run_dir / 'episodes'}"
-        )
-        evaluate_units(units, runner, progress=progress)
-        stage_s["eval"] = time.time() - mark
+        if n_workers > 1 and hasattr(runner, "run_graph"):
+            # One pool for both stages: a case is evaluated as soon as its policy is trained.
+            units, timings = train_and_evaluate(preset, run_dir, datasets, runner, redo=redo, progress=progress)
+            graph_s = time.time() - mark
+            trained = max((t["end_s"] for t in timings if t["kind"] == "train"), default=0.0)
+            # "train": until the last training ended; "eval": the evaluation left after it.
+            stage_s.update(train=trained, eval=max(0.0, graph_s - trained), overlapped=True)
+            extra["job_s"] = timings
+        else:  # one worker, or a runner without run_graph: all training, then all evaluation
+            checkpoints = train_policies(preset, run_dir, datasets, redo=redo, progress=progress,
+                                         runner=runner if n_workers > 1 else None)
+            stage_s["train"], mark = time.time() - mark, time.time()
+            units = evaluation_units(preset, run_dir, checkpoints)
+            prepare_units(units, redo=redo)
+            write_run_manifest(run_dir, "bench", preset, units)
+            _log(
+                f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with {n_workers} "
+                f"worker(s): {run_dir / 'episodes'}"
+            )
+            evaluate_units(units, runner, progress=progress)
+            stage_s["eval"] = time.time() - mark
     write_run_manifest(run_dir, "bench", preset, units, wall_time_s=time.time() - started,
-                       stage_s={**stage_s, "workers": n_workers, "runner": type(runner).__name__})
+                       stage_s={**stage_s, "workers": n_workers, "runner": type(runner).__name__}, **extra)
     summary, _notes = finish_run(run_dir, report=report)
     return summary
 
@@ -374,10 +482,11 @@ def finish_run(run_dir: str | os.PathLike, *, report: bool) -> tuple[dict[str, A
 
 def write_run_manifest(
     run_dir: Path, kind: str, preset: BenchPreset, units: list[WorkUnit], *, wall_time_s: float | None = None,
-    stage_s: dict[str, Any] | None = None,
+    stage_s: dict[str, Any] | None = None, job_s: list[dict[str, Any]] | None = None,
 ) -> None:
     """run.json: what the run is, what it plans, and measured timing (policy latency from the episodes;
-    ``stage_s``: this invocation's wall seconds per stage, with its worker count and runner)."""
+    ``stage_s``: this invocation's wall seconds per stage, with its worker count and runner; ``job_s``:
+    each job's start and end when training and evaluation ran as one graph, :func:`train_and_evaluate`)."""
     latency, calls = 0.0, 0
     for u in units:
         for rec in read_jsonl(u.path):
@@ -391,6 +500,7 @@ def write_run_manifest(
         policy_latency_s=latency / calls if calls else None,
         wall_time_s=wall_time_s,
         stage_s=stage_s,
+        **({} if job_s is None else {"job_s": job_s}),
         status="complete" if wall_time_s is not None else "running",
     )
 
