@@ -6,6 +6,7 @@ Skipped with the reason when Ray is not installed or cannot start here.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -333,3 +334,36 @@ def test_training_jobs_run_as_ray_tasks_and_match_in_process_training(ray_cluste
     remote = load_file(str(checkpoints[("reach-v3", 1)] / "model.safetensors"))
     local = load_file(str(tmp_path / "here" / "model.safetensors"))
     assert remote.keys() == local.keys() and all((remote[k] == local[k]).all() for k in local)  # bit for bit
+
+
+def test_a_job_graph_runs_training_then_its_units_streamed_and_skips_what_needs_a_failure(
+        ray_cluster, checkpoint, reference, tmp_path):
+    """``RayRunner.run_graph``: plain jobs as tasks, units as streaming tasks (records written by the driver,
+    the same episodes as in-process), each unit after the job it needs; a unit that needs a failed job is
+    skipped, and the failure is named."""
+    from dvac.bench.runner import JobGraph
+
+    def _stand_in_training(name: str) -> str:  # local: Ray pickles it by value (workers cannot import tests)
+        return name
+
+    def _failing_training(name: str) -> str:
+        raise ValueError(f"{name} has no data")
+
+    units = _units(tmp_path, checkpoint, METHODS, EPISODES)
+    graph = JobGraph()
+    train = graph.add("train", _stand_in_training, "train")
+    bad = graph.add("bad", _failing_training, "bad")
+    for unit in units:
+        graph.add(unit.key, run_unit, unit, needs=(train,), rank=1)
+    orphan = dataclasses.replace(units[0], method="fixed-8")
+    graph.add(orphan.key, run_unit, orphan, needs=(bad,), rank=1)
+    done = []
+    with pytest.raises(RuntimeError, match=r"1 work unit\(s\) failed; first: bad: .*bad has no data.*1 job\(s\) that "
+                                           r"need a failed one did not run \(first: reach-v3__clean__fixed-8\)"):
+        for job, result in RayRunner(seeds_per_task=3).run_graph(graph):
+            done.append(job.name)
+            if job.name != "train":
+                assert result.episodes_done == result.episodes_total == EPISODES
+    assert done[0] == "train" and sorted(done[1:]) == sorted(u.key for u in units)
+    assert all(job.start_s >= train.end_s for job in graph.jobs if job.item in units)
+    _assert_same_episodes(tmp_path, reference, EPISODES)

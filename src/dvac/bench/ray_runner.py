@@ -20,6 +20,10 @@ the episodes in flight. An application error in a unit is not retried: the other
 finish, then a ``RuntimeError`` names each failed unit and its error. Any other picklable function runs as
 one plain Ray task per unit (training jobs, for instance).
 
+:meth:`RayRunner.run_graph` runs a :class:`~dvac.bench.runner.JobGraph` (``dvac bench``: training jobs, and
+units that need them) the same way, job by job: units as above, anything else as plain tasks, with no
+more in flight than the cluster has CPUs for, so that the graph picks what starts next.
+
 Without an ``address`` the runner starts a local Ray instance of ``num_workers`` CPUs and shuts it down
 at the end; if this process dies first (``kill -9``), a watchdog process kills what is left of that
 instance (:class:`~dvac.bench.processes.InstanceWatchdog`; Linux, elsewhere ``ray stop`` does it). With
@@ -273,21 +277,14 @@ class RayRunner:
         errors: list[tuple[Any, str]] = []
         for i, unit in enumerate(units):
             try:  # what run_unit checks first (stale episodes, a missing checkpoint) fails this unit only
-                path = unit.path
-                if path not in recorded:
-                    records = read_jsonl(path)
-                    check_recorded(path, records, unit_fingerprint(unit))
-                    recorded[path] = {int(r["seed"]): r for r in records}
+                parts = self._parts(unit, recorded)
             except Exception as err:  # noqa: BLE001 - collected and raised after the other units
                 errors.append((unit, repr(err)))
                 continue
-            todo = [s for s in unit.seeds if s not in recorded[path]]
-            if not todo:  # finished by an earlier run: reported, never submitted
-                yield unit, self._result(unit, recorded[path], stats[i])
+            if not parts:  # finished by an earlier run: reported, never submitted
+                yield unit, self._result(unit, recorded[unit.path], stats[i])
                 continue
-            size = self.seeds_per_task or len(todo)
-            for start in range(0, len(todo), size):
-                part = dataclasses.replace(unit, seeds=tuple(todo[start : start + size]))
+            for part in parts:
                 pending[task.remote(part, self.threads_per_task)] = (i, part)  # a generator of items
                 remaining[i] += 1
         failed: set[int] = set()
@@ -308,7 +305,108 @@ class RayRunner:
                 yield unit, self._result(unit, recorded[unit.path], stats[i])
         _raise_failures(errors)
 
+    def run_graph(self, graph: Any) -> Iterator[tuple[Any, Any]]:
+        """Run a :class:`~dvac.bench.runner.JobGraph` as Ray tasks; yields ``(job, result)`` as jobs finish.
+
+        At most as many tasks are in flight as the cluster has CPUs for (``num_cpus`` / ``cpus_per_task``),
+        so each starts at once and the next is the graph's choice (:meth:`JobGraph.take`) when one ends; Ray's
+        own queue would start them in the order submitted. An evaluation unit (``run_unit`` on a
+        :class:`WorkUnit`) runs as in :meth:`run`: its remaining seeds as streaming tasks, the driver
+        appending each record; any other job is one plain task. A unit's error fails that job only (the
+        jobs that need it are skipped); the failures are raised at the end (:meth:`JobGraph.raise_failures`).
+        """
+        if not graph.jobs:
+            return
+        with self.session() as ray:
+            slots = max(1, int(float(ray.cluster_resources().get("CPU", 1)) // self.cpus_per_task))
+            yield from self._run_graph(ray, graph, slots)
+        graph.raise_failures()
+
+    def _run_graph(self, ray: Any, graph: Any, slots: int) -> Iterator[tuple[Any, Any]]:
+        unit_task = ray.remote(_remote_unit).options(**self._options())
+        call_task = ray.remote(_remote_call).options(**self._options())
+        recorded: dict[Path, dict[int, dict[str, Any]]] = {}
+        pending: dict[Any, tuple[Any, WorkUnit | None]] = {}  # ref or generator -> (job, the unit part or None)
+        parts_left: dict[int, int] = {}  # id(job) -> its unit's tasks not yet finished
+        stats: dict[int, list[float]] = {}  # id(job) -> new episodes, policy calls, inference seconds
+        try:
+            while True:
+                while len(pending) < slots and (job := graph.take()) is not None:
+                    if job.fn is not run_unit or not isinstance(job.item, WorkUnit):
+                        pending[call_task.remote(job.fn, job.item, self.threads_per_task)] = (job, None)
+                        continue
+                    try:
+                        parts = self._parts(job.item, recorded)
+                    except Exception as err:  # noqa: BLE001 - this job fails; raised at the end
+                        graph.fail(job, err)
+                        continue
+                    stats[id(job)] = [0, 0, 0.0]
+                    if not parts:  # finished by an earlier run
+                        graph.finish(job)
+                        yield job, self._result(job.item, recorded[job.item.path], stats[id(job)])
+                        continue
+                    parts_left[id(job)] = len(parts)
+                    for part in parts:
+                        pending[unit_task.remote(part, self.threads_per_task)] = (job, part)
+                if not pending:
+                    return
+                ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+                for ref in ready:
+                    job, part = pending[ref]
+                    if part is None:  # a plain task ended
+                        del pending[ref]
+                        try:
+                            result = ray.get(ref)
+                        except Exception as err:  # noqa: BLE001 - this job fails; raised at the end
+                            graph.fail(job, RuntimeError(_describe(err)))
+                            continue
+                        graph.finish(job)
+                        yield job, result
+                        continue
+                    try:  # a unit's streaming task has an item (or ended)
+                        kind, payload = ray.get(next(ref))
+                    except StopIteration:
+                        del pending[ref]
+                        continue
+                    except Exception as err:  # noqa: BLE001 - the task failed (after its retries)
+                        del pending[ref]
+                        if job.state == "running":
+                            graph.fail(job, RuntimeError(_describe(err)))
+                        continue
+                    if kind == "episode":
+                        self._write(job.item, part, [payload], recorded)
+                        continue
+                    stats[id(job)][0] += payload.episodes_done
+                    stats[id(job)][1] += payload.policy_calls
+                    stats[id(job)][2] += payload.inference_time_s
+                    parts_left[id(job)] -= 1
+                    if parts_left[id(job)] == 0 and job.state == "running":
+                        graph.finish(job)
+                        yield job, self._result(job.item, recorded[job.item.path], stats[id(job)])
+        finally:
+            for ref in pending:  # interrupted (KeyboardInterrupt, a closed generator): stop the rest
+                try:
+                    ray.cancel(ref, force=True)
+                except Exception:  # noqa: BLE001, S110 - best effort: the task may have just finished
+                    pass
+
     # -- helpers ----------------------------------------------------------------------------------
+
+    def _parts(self, unit: WorkUnit, recorded: dict[Path, dict[int, dict[str, Any]]]) -> list[WorkUnit]:
+        """The unit's seeds not yet on disk, in parts of at most ``seeds_per_task`` (none: finished).
+
+        Reads the unit's episode file once per run (into ``recorded``) and refuses stale records as
+        run_unit would; raises what that check raises (stale episodes, a missing checkpoint).
+        """
+        path = unit.path
+        if path not in recorded:
+            records = read_jsonl(path)
+            check_recorded(path, records, unit_fingerprint(unit))
+            recorded[path] = {int(r["seed"]): r for r in records}
+        todo = [s for s in unit.seeds if s not in recorded[path]]
+        size = self.seeds_per_task or len(todo) or 1
+        return [dataclasses.replace(unit, seeds=tuple(todo[start : start + size]))
+                for start in range(0, len(todo), size)]
 
     def _write(
         self, unit: WorkUnit, part: WorkUnit, records: list[dict[str, Any]],

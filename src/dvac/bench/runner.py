@@ -140,10 +140,6 @@ class JobGraph:
                 if job.state == "waiting" and any(n.state in ("failed", "refused", "skipped") for n in job.needs):
                     job.state, changed = "skipped", True
 
-    @property
-    def running(self) -> int:
-        return sum(job.state == "running" for job in self.jobs)
-
     def raise_failures(self) -> None:
         """After the run: nothing if every job finished; else the first refusal as it is (a job's check
         raised: e.g. stale episodes), else the first OSError of a job as it is (disk full, permission
