@@ -80,3 +80,13 @@ def test_labelling_family_names_and_needs():
         assert isinstance(family.build(spec.config, Plan2D(), BuildContext(num_envs=1, simulator=sim)), LabellingOracle)
     with pytest.raises(ValueError, match="unknown method"):  # outside the block: the built-in families only
         parse_method("oracle-label")
+
+
+def test_labelling_refuses_the_expected_outcome_oracle():
+    """Its labels are the realized look-ahead's outcomes; the expected oracle records others (replicate_*)."""
+    with labelling_registered(), pytest.raises(ValueError, match="unknown method"):
+        parse_method("oracle-label-e4")
+    with pytest.raises(ValueError, match="oracle-label records the realized look-ahead's outcomes, got replicates=4"):
+        LabellingOracle(Plan2D(), HindsightConfig(horizon=16, replicates=4), state_of=lambda env: None,
+                        make_env=LineEnv, noise_for=lambda s, t: np.zeros((16, 2)),
+                        replicate_noise_for=lambda *key: np.zeros((16, 2)), reseed_lookahead=lambda *key: None)

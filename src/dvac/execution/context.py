@@ -64,6 +64,13 @@ class Simulator:
     """The policy of look-ahead queries (None: the strategy's own policy)."""
     task_index: int | None = None
     """Task id passed to a multi-task policy's look-ahead queries (None: single task)."""
+    replicate_noise_for: Callable[[int, int, int, int], Any] | None = None
+    """``replicate_noise_for(seed, decision_step, replicate, step) -> (H, A)``: fresh flow noise for look-ahead
+    replicate r of the decision at decision_step, not the rollout's (the expected-outcome oracle,
+    ``oracle-hindsight-e<R>``); None: the simulator offers no replicates."""
+    reseed_lookahead: Callable[[Any, int, int], None] | None = None
+    """``reseed_lookahead(env, decision_step, replicate)``: give a look-ahead env just restored from a snapshot a
+    fresh condition RNG (actuation and observation noise) for that replicate; None: no replicates."""
 
 
 @dataclass(frozen=True)

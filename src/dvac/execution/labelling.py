@@ -54,6 +54,9 @@ class LabellingOracle(HindsightOracle):
 
     def __init__(self, policy: ChunkPolicy, config: HindsightConfig, *, features: FeatureConfig | None = None,
                  observer: Callable[[dict[str, Any]], None] | None = None, **kwargs: Any) -> None:
+        if isinstance(config, HindsightConfig) and config.replicates is not None:
+            raise ValueError(f"oracle-label records the realized look-ahead's outcomes, got replicates="
+                             f"{config.replicates} (the expected-outcome oracle records replicate_* outcomes instead)")
         super().__init__(policy, config, **kwargs)
         self.tracker = FeatureTracker(self.num_envs, features or FeatureConfig())
         self.observer = observer

@@ -41,6 +41,39 @@
   policy adapter (``Simulator.lookahead_policy``, e.g. without the evaluation's fixed-size batch padding,
   which only buys batch-independence the look-ahead does not need: its batches depend on the env's own
   state alone).
+
+  The realized look-ahead also *foresees* randomness no deployable rule can know: it replays the rollout's
+  own future flow noise (common random numbers) and the snapshot's condition RNG (the actuation and
+  observation noise the live episode will draw). So part of its headroom is foresight of sampling noise.
+
+* ``oracle-hindsight-e<R>`` (the same class, ``HindsightConfig.replicates`` = R; e.g.
+  ``oracle-hindsight-e8-k10``), the *expected-outcome* oracle: every candidate is judged over R look-ahead
+  replicates, each a fresh draw of the world's randomness instead of the realized one. Replicate r restores
+  the snapshot into a look-ahead env of its own per candidate, gives it a fresh condition RNG
+  (``Simulator.reseed_lookahead(env, t, r)``) and feeds every look-ahead query at step s the fresh flow
+  noise ``Simulator.replicate_noise_for(seed, t, r, s)`` (layout seed, decision step t, replicate r, step
+  s), not the rollout's noise of (seed, s): so the oracle is reproducible, independent of which envs share
+  a batch, and within one replicate the candidates still share their noise (common random numbers between
+  candidates, not with the live episode). The decision maximizes :func:`expected_candidate`'s score, the
+  realized score averaged over replicates: the success rate within the look-ahead first, then the earlier
+  mean success step (over the replicates that succeeded), then the higher mean final reward (over all
+  replicates), exact ties to the larger N; with R = 1 it orders candidates exactly as
+  :func:`best_candidate` orders one replicate. The live rollout after the decision is unchanged (it runs
+  c[0:N*] on its own noise, as every method does). What the expected oracle still knows is the snapshot
+  itself: the true state, and on the ``perturbed`` condition the displacement schedule drawn at reset (only
+  its fresh-RNG parts, e.g. re-drawn directions, differ). The gap between the realized and the expected
+  oracle's headroom is the share that comes from foreseeing the noise, out of any state-based rule's
+  reach; the expected oracle is the fair target for a gate.
+
+  Cost: R x (the realized look-ahead's queries): at each look-ahead step one batched call of R x (the
+  candidates that replan then) rows, M NFE per row, all counted in ``nfe``, ``queries`` and ``samples``;
+  R x candidates look-ahead envs. The look-ahead of one decision is one batch; the decisions of several
+  envs at one step are not batched together, as for the realized oracle: the look-ahead policy runs without
+  the evaluation's fixed-size blocks, so a shared batch would make a row's last bits depend on which other
+  envs decide at that step. Signals recorded per decision, per replicate (not aggregated):
+  ``replicate_success_step`` and ``replicate_reward``, each (R, candidates) (the realized oracle's
+  ``lookahead_*`` names are not used, so no reader takes one for the other); :func:`expected_scores`
+  aggregates them.
 """
 
 from __future__ import annotations
@@ -59,7 +92,7 @@ from .context import ORACLE, BuildContext, Needs
 from .naming import NUMBER, format_number
 
 __all__ = ["HindsightConfig", "HindsightFamily", "HindsightOracle", "ShadowConfig", "ShadowFamily", "ShadowOracle",
-           "best_candidate"]
+           "best_candidate", "expected_candidate", "expected_scores"]
 
 
 @dataclass(frozen=True)
@@ -155,7 +188,9 @@ class HindsightConfig:
     candidate with the best outcome: success within the look-ahead first (earlier is better), else the higher
     MetaWorld reward (its shaped task progress, 0..10) at the look-ahead's last step; exact ties go to the
     larger N (fewer calls). Only the committed call counts in ``policy_calls``; every look-ahead call counts in
-    ``nfe`` (and ``queries``).
+    ``nfe`` (and ``queries``). With ``replicates`` = R the same look-ahead runs in R worlds of fresh flow noise
+    and condition RNG instead of the realized one, and the score is averaged over them (the expected-outcome
+    oracle, :func:`expected_candidate`).
     """
 
     candidates: tuple[int, ...] = HINDSIGHT_CANDIDATES
@@ -166,6 +201,10 @@ class HindsightConfig:
     """Replanning period after a candidate's own N actions, on the decision's grid (>= 1, <= H)."""
     max_seeds: int | None = None
     """Evaluate only the first K layout seeds of a unit (it is expensive); None: all of them."""
+    replicates: int | None = None
+    """None: judge each candidate on the realized randomness (the rollout's own flow noise and the snapshot's
+    condition RNG). R >= 1: the expected-outcome oracle, each candidate judged over R replicates of fresh
+    flow noise and a fresh condition RNG (:func:`expected_candidate`), at R times the look-ahead's cost."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.candidates, tuple) or not self.candidates:
@@ -178,23 +217,27 @@ class HindsightConfig:
         require_int("continuation", self.continuation, low=1)
         if self.max_seeds is not None:
             require_int("max_seeds", self.max_seeds, low=1)
+        if self.replicates is not None:
+            require_int("replicates", self.replicates, low=1)
 
 
 class HindsightFamily:
-    """``oracle-hindsight[-h<horizon>][-c<continuation>][-k<first K seeds>]``."""
+    """``oracle-hindsight[-h<horizon>][-c<continuation>][-e<replicates>][-k<first K seeds>]``."""
 
     kind = "oracle-hindsight"
     role = ORACLE
-    examples = ("oracle-hindsight", "oracle-hindsight-k10", "oracle-hindsight-h16-c2-k1")
-    syntax = "'oracle-hindsight' optionally -h<look-ahead steps> -c<continuation n> -k<first K seeds> (e.g. oracle-hindsight-k10)"
-    _pattern = re.compile(r"^oracle-hindsight(?:-h(?P<h>\d+))?(?:-c(?P<c>\d+))?(?:-k(?P<k>\d+))?$")
+    examples = ("oracle-hindsight", "oracle-hindsight-k10", "oracle-hindsight-h16-c2-k1", "oracle-hindsight-e8-k10")
+    syntax = ("'oracle-hindsight' optionally -h<look-ahead steps> -c<continuation n> -e<R fresh-noise replicates: "
+              "the expected outcome> -k<first K seeds> (e.g. oracle-hindsight-k10, oracle-hindsight-e8-k10)")
+    _pattern = re.compile(r"^oracle-hindsight(?:-h(?P<h>\d+))?(?:-c(?P<c>\d+))?(?:-e(?P<e>\d+))?(?:-k(?P<k>\d+))?$")
 
     def parse(self, name: str) -> HindsightConfig | None:
         m = self._pattern.match(name)
         if not m:
             return None
         return HindsightConfig(horizon=int(m["h"]) if m["h"] else 32, continuation=int(m["c"]) if m["c"] else 4,
-                               max_seeds=int(m["k"]) if m["k"] else None)
+                               max_seeds=int(m["k"]) if m["k"] else None,
+                               replicates=int(m["e"]) if m["e"] is not None else None)
 
     def name(self, config: HindsightConfig) -> str:
         parts = ["oracle-hindsight"]
@@ -202,6 +245,8 @@ class HindsightFamily:
             parts.append(f"h{config.horizon}")
         if config.continuation != 4:
             parts.append(f"c{config.continuation}")
+        if config.replicates is not None:
+            parts.append(f"e{config.replicates}")
         if config.max_seeds is not None:
             parts.append(f"k{config.max_seeds}")
         if config.candidates != HINDSIGHT_CANDIDATES:  # not expressible in a name; refuse a silent alias
@@ -209,10 +254,19 @@ class HindsightFamily:
         return "-".join(parts)
 
     def strategy(self, config: HindsightConfig, chunk_size: int) -> dict[str, Any]:
-        return {"kind": "oracle-hindsight", "candidates": list(config.candidates), "horizon": config.horizon,
-                "continuation": config.continuation, "max_seeds": config.max_seeds, "deployable": False,
-                "score": "success in the look-ahead (earlier first), else MetaWorld reward at its last step",
-                "cost": {"policy_calls": "committed calls only", "nfe": "committed + every look-ahead call"}}
+        strategy = {"kind": "oracle-hindsight", "candidates": list(config.candidates), "horizon": config.horizon,
+                    "continuation": config.continuation, "max_seeds": config.max_seeds, "deployable": False,
+                    "score": "success in the look-ahead (earlier first), else MetaWorld reward at its last step",
+                    "cost": {"policy_calls": "committed calls only", "nfe": "committed + every look-ahead call"}}
+        if config.replicates is None:  # the realized oracle's strategy (and fingerprint) stay as they were
+            return strategy
+        return {**strategy, "replicates": config.replicates,
+                "noise": "fresh per replicate: flow noise keyed by (seed, decision step, replicate, step) and a "
+                         "fresh condition RNG, not the rollout's",
+                "score": "over the replicates: success rate, then mean success step (earlier first), then mean "
+                         "MetaWorld reward at the look-ahead's last step",
+                "cost": {"policy_calls": "committed calls only",
+                         "nfe": "committed + every look-ahead call (replicates x the realized look-ahead's)"}}
 
     def check(self, config: HindsightConfig, chunk_size: int) -> None:
         too_long = [n for n in config.candidates if n > chunk_size]
@@ -236,8 +290,13 @@ def build_with_simulator(oracle_class: type[HindsightOracle], name: str, config:
     if sim is None:
         raise ValueError(f"method {name!r} needs BuildContext.simulator (snapshots and look-ahead "
                          "rollouts; the benchmark's run_unit supplies it), got none")
+    if config.replicates is not None and (sim.replicate_noise_for is None or sim.reseed_lookahead is None):
+        raise ValueError(f"method {name!r} needs Simulator.replicate_noise_for and Simulator.reseed_lookahead "
+                         "(fresh noise for its look-ahead replicates), got "
+                         f"replicate_noise_for={sim.replicate_noise_for!r}, reseed_lookahead={sim.reseed_lookahead!r}")
     return oracle_class(policy, config, state_of=sim.state_of, make_env=sim.make_env, noise_for=sim.noise_for,
                         lookahead_policy=sim.lookahead_policy, task_index=sim.task_index,
+                        replicate_noise_for=sim.replicate_noise_for, reseed_lookahead=sim.reseed_lookahead,
                         num_envs=context.num_envs, record=context.record)
 
 
@@ -246,6 +305,47 @@ def best_candidate(candidates: Sequence[int], success_step: Sequence[int | None]
     def key(i: int) -> tuple[bool, int, float, int]:
         step = success_step[i]
         return (step is not None, -(step if step is not None else 0), float(reward[i]), int(candidates[i]))
+
+    return max(range(len(candidates)), key=key)
+
+
+def expected_scores(success_step: Sequence[Sequence[int | None]], reward: Sequence[Sequence[float]]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per candidate, the expected outcome over R look-ahead replicates.
+
+    Args:
+        success_step: (R, C) the step of the first success within replicate r's look-ahead of candidate c,
+            None where it did not succeed.
+        reward: (R, C) the reward at the last step of that look-ahead.
+
+    Returns:
+        (C,) success rate (share of the R replicates that succeeded), (C,) mean success step over the
+        replicates that succeeded (0.0 where none did), (C,) mean final reward over all R replicates.
+    """
+    rewards = np.asarray(reward, dtype=np.float64)
+    if rewards.ndim != 2 or rewards.shape[0] < 1 or rewards.shape[1] < 1:
+        raise ValueError(f"reward must be (replicates, candidates), got shape {rewards.shape}")
+    if len(success_step) != rewards.shape[0] or any(len(row) != rewards.shape[1] for row in success_step):
+        raise ValueError(f"success_step must be (replicates, candidates) = {rewards.shape}, got "
+                         f"{[len(row) for row in success_step]} rows")
+    succeeded = np.array([[s is not None for s in row] for row in success_step], dtype=bool)
+    steps = np.array([[0.0 if s is None else float(s) for s in row] for row in success_step], dtype=np.float64)
+    count = succeeded.sum(axis=0)
+    mean_step = np.divide(steps.sum(axis=0), count, out=np.zeros(rewards.shape[1]), where=count > 0)
+    return count / rewards.shape[0], mean_step, rewards.mean(axis=0)
+
+
+def expected_candidate(candidates: Sequence[int], success_step: Sequence[Sequence[int | None]],
+                       reward: Sequence[Sequence[float]]) -> int:
+    """Index of the winning candidate over R replicates ((R, C) outcomes, see :func:`expected_scores`): max of
+    (success rate, -mean success step, mean final reward, N), lexicographically. With R = 1 this is
+    :func:`best_candidate` of the one replicate."""
+    rate, mean_step, mean_reward = expected_scores(success_step, reward)
+    if len(candidates) != len(rate):
+        raise ValueError(f"outcomes are for {len(rate)} candidates, got candidates={list(candidates)}")
+
+    def key(i: int) -> tuple[float, float, float, int]:
+        return (float(rate[i]), -float(mean_step[i]), float(mean_reward[i]), int(candidates[i]))
 
     return max(range(len(candidates)), key=key)
 
@@ -263,19 +363,30 @@ class HindsightOracle(ChunkExecutor):
         noise_for: ``noise_for(seed, step) -> (H, A)`` flow noise, the rollout's own.
         lookahead_policy: the policy of the look-ahead queries (default: ``policy``).
         task_index: task id passed to a multi-task policy's look-ahead queries (None: single task).
+        replicate_noise_for: ``(seed, decision step, replicate, step) -> (H, A)`` fresh flow noise of the
+            expected-outcome oracle's replicates (needed when ``config.replicates`` is set).
+        reseed_lookahead: ``(env, decision step, replicate)``: a fresh condition RNG for a look-ahead env just
+            restored from a snapshot (needed when ``config.replicates`` is set).
     """
 
     counts_actions = True
 
     def __init__(self, policy: ChunkPolicy, config: HindsightConfig, *, state_of: Callable[[int], Any],
                  make_env: Callable[[], Any], noise_for: Callable[[int, int], np.ndarray],
-                 lookahead_policy: ChunkPolicy | None = None, task_index: int | None = None, num_envs: int = 1,
+                 lookahead_policy: ChunkPolicy | None = None, task_index: int | None = None,
+                 replicate_noise_for: Callable[[int, int, int, int], np.ndarray] | None = None,
+                 reseed_lookahead: Callable[[Any, int, int], None] | None = None, num_envs: int = 1,
                  record: bool = False, on_decision: Callable[[DecisionRecord], None] | None = None) -> None:
         if not isinstance(config, HindsightConfig):
             raise ValueError(f"config must be a HindsightConfig, got {type(config).__name__}")
+        if config.replicates is not None and (replicate_noise_for is None or reseed_lookahead is None):
+            raise ValueError(f"replicates={config.replicates} needs replicate_noise_for and reseed_lookahead (fresh "
+                             f"noise per replicate), got replicate_noise_for={replicate_noise_for!r}, "
+                             f"reseed_lookahead={reseed_lookahead!r}")
         super().__init__(policy, num_envs=num_envs, record=record, on_decision=on_decision)
         self.config = config
         self.state_of, self.make_env, self.noise_for = state_of, make_env, noise_for
+        self.replicate_noise_for, self.reseed_lookahead = replicate_noise_for, reseed_lookahead
         self.lookahead_policy = policy if lookahead_policy is None else lookahead_policy
         self.task_index = task_index
         self._lookahead_envs: list[Any] = []
@@ -299,44 +410,63 @@ class HindsightOracle(ChunkExecutor):
         if too_long:
             raise ValueError(f"candidates and continuation must be <= the chunk size H={horizon}, got {too_long}")
         observation, previous = _rows_of(self._obs, "observation", b), _rows_of(self._obs, "prev_observation", b)
+        candidates, replicates = self.config.candidates, self.config.replicates
         n_exec = np.zeros(b, dtype=np.int64)
         success_steps, rewards = [], []
         for j, env in enumerate(env_ids):
             prev = observation[j] if previous is None else previous[j]
             steps, reward, nfe, queries = self._lookahead(int(env), actions[j], observation[j], prev)
-            n_exec[j] = self.config.candidates[best_candidate(self.config.candidates, steps, reward)]
+            if replicates is None:
+                best = best_candidate(candidates, steps, reward)
+            else:  # rows are (replicate, candidate), replicate-major
+                k = len(candidates)
+                steps = [steps[r * k:(r + 1) * k] for r in range(replicates)]
+                reward = [reward[r * k:(r + 1) * k] for r in range(replicates)]
+                best = expected_candidate(candidates, steps, reward)
+            n_exec[j] = candidates[best]
             success_steps.append(steps)
             rewards.append(reward)
             self.nfe[env] += nfe
             self.queries[env] += queries
             self.samples[env] += queries
-        return Plan(n_exec=n_exec, signals={"lookahead_success_step": success_steps, "lookahead_reward": rewards})
+        if replicates is None:
+            signals = {"lookahead_success_step": success_steps, "lookahead_reward": rewards}
+        else:
+            signals = {"replicate_success_step": success_steps, "replicate_reward": rewards}
+        return Plan(n_exec=n_exec, signals=signals)
 
     def _lookahead(self, env: int, chunk: np.ndarray, obs: np.ndarray, prev: np.ndarray
                    ) -> tuple[list[int | None], list[float], int, int]:
-        """Roll every candidate out from env's current state; (success steps, final rewards, NFE, queries)."""
+        """Roll every candidate out from env's current state, in each world: the realized one, or each of the R
+        replicates (rows replicate-major: row r * C + c). (success steps, final rewards, NFE, queries), per row."""
         candidates, cont = self.config.candidates, self.config.continuation
-        while len(self._lookahead_envs) < len(candidates):
+        worlds = 1 if self.config.replicates is None else self.config.replicates
+        rows = worlds * len(candidates)
+        while len(self._lookahead_envs) < rows:
             self._lookahead_envs.append(self.make_env())
         snapshot = self.state_of(env)
-        sims = self._lookahead_envs[:len(candidates)]
+        sims = self._lookahead_envs[:rows]
         for sim in sims:
             sim.set_state(snapshot)
         seed, start = int(sims[0].episode_seed), int(sims[0].elapsed_steps)
-        queues = [list(chunk[:n]) for n in candidates]
-        current = [np.asarray(obs, dtype=np.float64)] * len(candidates)
-        before = [np.asarray(prev, dtype=np.float64)] * len(candidates)
-        done = [False] * len(candidates)
-        success_step: list[int | None] = [None] * len(candidates)
-        reward = [0.0] * len(candidates)
+        if self.config.replicates is not None:
+            for row, sim in enumerate(sims):
+                self.reseed_lookahead(sim, start, row // len(candidates))
+        queues = [list(chunk[:n]) for _ in range(worlds) for n in candidates]
+        current = [np.asarray(obs, dtype=np.float64)] * rows
+        before = [np.asarray(prev, dtype=np.float64)] * rows
+        done = [False] * rows
+        success_step: list[int | None] = [None] * rows
+        reward = [0.0] * rows
         nfe = queries = 0
         for i in range(self.config.horizon):
-            live = [c for c in range(len(candidates)) if not done[c]]
+            live = [c for c in range(rows) if not done[c]]
             if not live:
                 break
             need = [c for c in live if not queues[c]]
             if need:
-                out = self.lookahead_policy.predict_chunk(self._batch(need, current, before, seed, start + i))
+                noise = self._noise([c // len(candidates) for c in need], seed, start, start + i)
+                out = self.lookahead_policy.predict_chunk(self._batch(need, current, before, noise))
                 planned = np.asarray(to_numpy(out.actions))
                 run = cont - i % cont  # up to the decision's replanning grid t + j * continuation
                 for r, c in enumerate(need):
@@ -351,13 +481,22 @@ class HindsightOracle(ChunkExecutor):
                 done[c] = bool(terminated or truncated)
         return success_step, reward, nfe, queries
 
-    def _batch(self, rows: list[int], current: list[np.ndarray], before: list[np.ndarray], seed: int,
-               step: int) -> dict[str, np.ndarray]:
-        noise = np.asarray(self.noise_for(seed, step), dtype=np.float32)
+    def _noise(self, worlds: list[int], seed: int, decision_step: int, step: int) -> np.ndarray:
+        """(len(worlds), H, A) flow noise of look-ahead rows at ``step``: the rollout's own noise of (seed, step)
+        for the realized oracle; replicate w's fresh noise of (seed, decision step, w, step) otherwise."""
+        if self.config.replicates is None:
+            noise = np.asarray(self.noise_for(seed, step), dtype=np.float32)
+            return np.broadcast_to(noise, (len(worlds), *noise.shape)).copy()
+        fresh = {w: np.asarray(self.replicate_noise_for(seed, decision_step, w, step), dtype=np.float32)
+                 for w in sorted(set(worlds))}
+        return np.stack([fresh[w] for w in worlds])
+
+    def _batch(self, rows: list[int], current: list[np.ndarray], before: list[np.ndarray],
+               noise: np.ndarray) -> dict[str, np.ndarray]:
         batch = {
             "observation": np.stack([current[c] for c in rows]).astype(np.float32),
             "prev_observation": np.stack([before[c] for c in rows]).astype(np.float32),
-            "noise": np.broadcast_to(noise, (len(rows), *noise.shape)).copy(),
+            "noise": noise,
         }
         if self.task_index is not None:
             batch["task_index"] = np.full(len(rows), self.task_index, dtype=np.int64)

@@ -299,7 +299,8 @@ class MethodSpec:
             return
         needs = self.needs
         unused = _ShapeOnly(chunk_size)
-        stand_in = Simulator(state_of=unused.refuse, make_env=unused.refuse, noise_for=unused.refuse)
+        stand_in = Simulator(state_of=unused.refuse, make_env=unused.refuse, noise_for=unused.refuse,
+                             replicate_noise_for=unused.refuse, reseed_lookahead=unused.refuse)
         context = BuildContext(num_envs=1, record=False, latency=latency,
                                weak_policy=unused if needs.weak_policy else None,
                                simulator=stand_in if needs.simulator else None)
