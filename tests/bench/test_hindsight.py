@@ -193,16 +193,16 @@ def checkpoint_with_weak(tmp_path_factory):
     return path
 
 
-def _records(run_dir, checkpoint, method, seeds, steps=40):
+def _records(run_dir, checkpoint, method, seeds, steps=40, condition="clean"):
     from dvac.bench.evaluate import WorkUnit, run_unit
     from dvac.records import read_jsonl
     from dvac.rundir import UnitKey, episodes_path
 
-    unit = WorkUnit(run_dir=str(run_dir), checkpoint=str(checkpoint), task="reach-v3", condition="clean",
+    unit = WorkUnit(run_dir=str(run_dir), checkpoint=str(checkpoint), task="reach-v3", condition=condition,
                     method=method, seeds=tuple(seeds), env={"max_episode_steps": steps},
                     eval={"num_envs": 2, "num_steps": 3, "tail": 2})
     run_unit(unit)
-    return sorted(read_jsonl(episodes_path(run_dir, UnitKey("reach-v3", "clean", method))), key=lambda r: r["seed"])
+    return sorted(read_jsonl(episodes_path(run_dir, UnitKey("reach-v3", condition, method))), key=lambda r: r["seed"])
 
 
 def _trajectory(record):
@@ -247,6 +247,67 @@ def test_run_unit_runs_the_hindsight_oracle_on_the_first_k_seeds(tmp_path, check
             best = best_candidate([1, 2, 4, 8, 16], t["lookahead_success_step"], t["lookahead_reward"])
             assert [1, 2, 4, 8, 16][best] == t["n_exec"]
     assert len({n for r in records for n in r["exec_lengths"]}) > 1  # it did choose among the candidates
+
+
+def test_run_unit_runs_the_expected_outcome_oracle_over_fresh_replicates(tmp_path, checkpoint_with_weak):
+    from dvac.execution.oracle import expected_candidate
+
+    seeds = [1_000_000, 1_000_001]
+    records = _records(tmp_path, checkpoint_with_weak, "oracle-hindsight-h16-e2-k1", seeds, steps=24,
+                       condition="actuation_noise")
+    assert [r["seed"] for r in records] == seeds[:1]
+    (r,) = records
+    assert r["strategy"]["replicates"] == 2
+    assert r["policy_calls"] == len(r["exec_lengths"]) == len(r["trace"])
+    assert r["nfe"] == 3 * r["queries"] and r["queries"] == r["samples"] > r["policy_calls"]
+    differ = 0
+    for t in r["trace"]:
+        assert "lookahead_reward" not in t
+        assert np.asarray(t["replicate_reward"]).shape == (2, 5) and len(t["replicate_success_step"]) == 2
+        best = expected_candidate([1, 2, 4, 8, 16], t["replicate_success_step"], t["replicate_reward"])
+        assert [1, 2, 4, 8, 16][best] == t["n_exec"]
+        differ += t["replicate_reward"][0] != t["replicate_reward"][1]
+    assert differ == len(r["trace"])  # the two replicates draw their own noise
+
+
+def test_lookahead_noise_is_fresh_and_keyed():
+    from dvac.bench.noise import flow_noise, lookahead_noise
+
+    shape = (16, 4)
+    for seed, t, s in ((7, 0, 0), (7, 12, 12), (1_000_000, 12, 20)):
+        fresh = lookahead_noise(seed, t, 0, s, shape)
+        assert fresh.shape == shape and fresh.dtype == np.float32
+        np.testing.assert_array_equal(fresh, lookahead_noise(seed, t, 0, s, shape))  # a function of its key
+        for sample in range(4):  # never the rollout's noise of (seed, step), whatever its sample
+            assert not np.allclose(fresh, flow_noise(seed, s, shape, sample))
+        assert not np.allclose(fresh, lookahead_noise(seed, t, 1, s, shape))  # nor another replicate's
+        assert not np.allclose(fresh, lookahead_noise(seed, t + 1, 0, s, shape))  # nor another decision's
+
+
+def test_reseed_condition_draws_fresh_actuation_noise_from_a_snapshot():
+    config = EnvConfig("reach-v3", condition="actuation_noise", max_episode_steps=30)
+    env, other = make_env(config, seed=0), make_env(config, seed=0)
+    env.reset(seed=3)
+    for _ in range(3):
+        env.step(np.zeros(4))
+    snapshot = env.get_state()
+    live = [env.step(np.zeros(4))[4]["executed_action"] for _ in range(3)]
+
+    def continued(key):
+        other.set_state(snapshot)
+        if key is not None:
+            other.reseed_condition(*key)
+        return [other.step(np.zeros(4))[4]["executed_action"] for _ in range(3)]
+
+    assert _same(continued(None), live)  # restored: the episode's own noise
+    fresh = continued((3, 0))
+    assert not any(np.array_equal(a, b) for a, b in zip(fresh, live, strict=True))
+    assert _same(continued((3, 0)), fresh)  # reproducible
+    assert not _same(continued((3, 1)), fresh)  # another replicate, other noise
+    with pytest.raises(ValueError, match="key must be an integer >= 0"):
+        other.reseed_condition(-1)
+    env.close()
+    other.close()
 
 
 def test_the_weak_weights_enter_the_fingerprint_of_the_forward_bid_only(tmp_path, checkpoint_with_weak):

@@ -17,13 +17,17 @@ __all__ = ["rollout_simulator"]
 def rollout_simulator(policy: Any, envs: Any, env_config: Any, *, task_index: int | None = None) -> Simulator:
     """The simulator of one rollout: ``policy`` a FlowChunkPolicy, ``envs`` an in-process
     :class:`~dvac.bench.envs.SeededEnvBatch` (its ``get_state(slot)``), look-ahead envs made from ``env_config``;
-    the look-ahead uses the same model and noise stream without the evaluation's batch padding."""
+    the look-ahead uses the same model and noise stream without the evaluation's batch padding. The
+    expected-outcome oracle's replicates get fresh flow noise (:func:`~dvac.bench.noise.lookahead_noise`) and a
+    fresh condition RNG (:meth:`~dvac.bench.envs.MetaWorldEnv.reseed_condition` of (decision step, replicate))."""
     from .envs import make_env
-    from .noise import flow_noise
+    from .noise import flow_noise, lookahead_noise
     from .policy import FlowChunkPolicy
 
     shape = (policy.chunk_size, policy.action_dim)
     lookahead = FlowChunkPolicy(policy.model, num_steps=policy.num_steps, tail=policy.tail)
     return Simulator(state_of=envs.get_state, make_env=lambda: make_env(env_config, seed=0),
                      noise_for=lambda seed, step: flow_noise(seed, step, shape), lookahead_policy=lookahead,
-                     task_index=task_index)
+                     task_index=task_index,
+                     replicate_noise_for=lambda seed, t, r, step: lookahead_noise(seed, t, r, step, shape),
+                     reseed_lookahead=lambda env, t, r: env.reseed_condition(t, r))

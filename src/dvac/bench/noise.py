@@ -3,7 +3,8 @@
 Every policy call of an evaluation draws its noise from its own episode's layout seed and the step it plans
 at, so an episode's numbers do not depend on which other episodes share its batch, and every
 single-sample method sees the same noise at the same state (paired comparisons). The hindsight oracle's
-look-ahead replays the same stream.
+look-ahead replays the same stream; the expected-outcome oracle's replicates (``oracle-hindsight-e<R>``) draw
+their own (:func:`lookahead_noise`).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["flow_noise", "rollout_noise"]
+__all__ = ["flow_noise", "lookahead_noise", "rollout_noise"]
 
 
 def flow_noise(seed: int, step: int, shape: tuple[int, int], sample: int = 0) -> np.ndarray:
@@ -22,6 +23,19 @@ def flow_noise(seed: int, step: int, shape: tuple[int, int], sample: int = 0) ->
     methods); extra samples j > 0 of a multi-sample method have their own streams.
     """
     key = [seed, step, 0xF10] if sample == 0 else [seed, step, 0xF10, sample]
+    return np.random.default_rng(key).standard_normal(shape).astype(np.float32)
+
+
+_LOOKAHEAD_STREAM = 0xE7A5
+"""Last word of a look-ahead replicate's key: NumPy's SeedSequence pads keys with zeros, so a key ending in
+a replicate or step index 0 could equal a shorter key; a nonzero last word keeps the streams apart."""
+
+
+def lookahead_noise(seed: int, decision_step: int, replicate: int, step: int, shape: tuple[int, int]) -> np.ndarray:
+    """Flow noise of a look-ahead query at ``step`` in replicate ``replicate`` of the expected-outcome
+    oracle's decision at ``decision_step`` (episode of layout ``seed``): fresh, never the rollout's noise of
+    (seed, step), the same for every candidate of that replicate, and a function of the key alone."""
+    key = [seed, decision_step, replicate, step, _LOOKAHEAD_STREAM]
     return np.random.default_rng(key).standard_normal(shape).astype(np.float32)
 
 

@@ -71,6 +71,9 @@ from dvac.bench.phases import PhaseLabeler, smooth_phase_labels
 __all__ = ["EpisodeSummary", "MetaWorldEnv", "make_env"]
 
 _CONDITION_STREAM = 0xD7AC  # mixed into the layout seed for the condition's own RNG
+# Last word of a reseeded condition RNG's key (NumPy pads keys with zeros: a key ending in 0 could equal the
+# episode's own [seed, _CONDITION_STREAM]).
+_RESEEDED_STREAM = 0x5EED
 
 
 @dataclass(frozen=True)
@@ -269,6 +272,17 @@ class MetaWorldEnv(gymnasium.Env):
     def set_state(self, state: EnvSnapshot) -> None:
         """Restore a :meth:`get_state` snapshot (the snapshot stays usable for further restores)."""
         restore(self, state)
+
+    def reseed_condition(self, *key: int) -> None:
+        """Replace the condition's RNG (actuation and observation noise, re-drawn perturbation directions) by a
+        fresh stream of (layout seed, ``key``): a look-ahead restored from a snapshot then draws its own noise,
+        not the episode's. The perturbation schedule, drawn at reset, is left as it is."""
+        if self._episode_seed is None:
+            raise RuntimeError("reseed_condition needs an episode started with reset(seed=...)")
+        words = [require_int("key", k, low=0) for k in key]
+        self._condition_rng = np.random.default_rng(
+            np.random.SeedSequence([self._episode_seed, _CONDITION_STREAM, *words, _RESEEDED_STREAM])
+        )
 
     # -- episode records -----------------------------------------------------------------------
 
