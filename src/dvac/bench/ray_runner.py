@@ -384,11 +384,7 @@ class RayRunner:
                         graph.finish(job)
                         yield job, self._result(job.item, recorded[job.item.path], stats[id(job)])
         finally:
-            for ref in pending:  # interrupted (KeyboardInterrupt, a closed generator): stop the rest
-                try:
-                    ray.cancel(ref, force=True)
-                except Exception:  # noqa: BLE001, S110 - best effort: the task may have just finished
-                    pass
+            _cancel(ray, pending)
 
     # -- helpers ----------------------------------------------------------------------------------
 
@@ -471,11 +467,16 @@ class RayRunner:
                 for ref in done:
                     yield ref, pending[ref]
         finally:
-            for ref in waiting:  # interrupted (KeyboardInterrupt, a closed generator): stop the rest
-                try:
-                    ray.cancel(ref, force=True)
-                except Exception:  # noqa: BLE001, S110 - best effort: the task may have just finished
-                    pass
+            _cancel(ray, waiting)
+
+
+def _cancel(ray: Any, refs: Any) -> None:
+    """Cancel the tasks of ``refs`` still running (an interrupted run: Ctrl-C, a closed generator)."""
+    for ref in list(refs):
+        try:
+            ray.cancel(ref, force=True)
+        except Exception:  # noqa: BLE001, S110 - best effort: the task may have just finished
+            pass
 
 
 def _raise_failures(errors: list[tuple[Any, str]]) -> None:
