@@ -252,3 +252,49 @@ def test_gymnasium_env_checker_passes(condition):
         )
     # Only the remark that the observation box is unbounded (the noise makes it so).
     assert all("infinity" in str(w.message) for w in caught), [str(w.message) for w in caught]
+
+
+@pytest.mark.parametrize("task", ["push-v3", "assembly-v3"])
+def test_a_copied_compiled_model_steps_exactly_like_a_fresh_compile(task):
+    """Envs copy a model compiled once per process instead of compiling the XML each time: the expert's
+    trajectory is the same bits as with MetaWorld's own class, and every env owns its model."""
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
+    from metaworld.policies import ENV_POLICY_MAP
+
+    def trajectory(env):
+        env._freeze_rand_vec, env.seeded_rand_vec = False, True
+        env.seed(3)
+        obs, _ = env.reset()
+        expert, rows = ENV_POLICY_MAP[task](), [obs]
+        for _ in range(40):
+            obs, reward, *_ = env.step(np.clip(expert.get_action(obs), -1.0, 1.0))
+            rows.append(np.append(obs, reward))
+        return np.concatenate([np.ravel(r) for r in rows])
+
+    fresh = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-goal-observable"]()
+    a, b = _make_metaworld_env(task), _make_metaworld_env(task)
+    assert type(a) is not type(fresh) and type(a).__name__ == type(fresh).__name__
+    assert np.array_equal(trajectory(a), trajectory(fresh))
+    assert a.model is not b.model
+    before = b.model.body_pos.copy()
+    a.model.body_pos[:] += 1.0
+    np.testing.assert_array_equal(b.model.body_pos, before)
+
+
+def test_an_unexpected_metaworld_class_layout_falls_back_to_compiling():
+    from dvac.bench.envs.metaworld_env import _with_model_cache
+
+    class Odd:
+        extra = 1
+
+        def __init__(self):
+            pass
+
+    class OddGoal(Odd):
+        def __init__(self):
+            pass
+
+        def other(self):
+            pass
+
+    assert _with_model_cache(OddGoal) is OddGoal

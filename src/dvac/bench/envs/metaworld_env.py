@@ -389,10 +389,60 @@ def make_env(config: EnvConfig, seed: int) -> MetaWorldEnv:
     return MetaWorldEnv(config, seed)
 
 
+_COMPILED_MODELS: dict[str, Any] = {}
+"""XML path -> its MuJoCo model compiled once in this process (compiling is ~0.19 s of an env's ~0.20 s)."""
+_CACHED_CLASSES: dict[type, type] = {}
+
+
+def _compiled_model_copy(path: str) -> Any:
+    """A private copy of the model compiled from ``path``: compiled on first use, then copied (``mj_copyModel``,
+    every field), so each env owns its model (MetaWorld edits its own, e.g. site positions) and its physics
+    is exactly a fresh compile's."""
+    import copy
+
+    import mujoco
+
+    model = _COMPILED_MODELS.get(path)
+    if model is None:
+        model = _COMPILED_MODELS[path] = mujoco.MjModel.from_xml_path(path)
+    return copy.deepcopy(model)
+
+
+def _initialize_from_cache(self: Any) -> tuple[Any, Any]:
+    """gymnasium's ``MujocoEnv._initialize_simulation`` (model from the XML, the offscreen buffer grown to the
+    render size, fresh data) with the compiled model copied instead of compiled again."""
+    import mujoco
+
+    model = _compiled_model_copy(self.fullpath)
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
+    return model, mujoco.MjData(model)
+
+
+def _with_model_cache(goal_cls: type) -> type:
+    """MetaWorld's goal-observable class ``goal_cls`` built on its task class with the model copied from a
+    once-compiled one (:func:`_initialize_from_cache`); ``goal_cls`` itself when it is not laid out as
+    expected (one base, its own ``__init__`` only), so an unknown MetaWorld falls back to compiling.
+
+    The override sits *below* the goal-observable class: its ``__init__`` calls ``super(type(env),
+    env).__init__()``, which a subclass of it would turn into endless recursion."""
+    cached = _CACHED_CLASSES.get(goal_cls)
+    if cached is None:
+        own = {k for k in vars(goal_cls) if k not in ("__module__", "__doc__", "__dict__", "__weakref__", "__parameters__")}
+        if len(goal_cls.__bases__) != 1 or own != {"__init__"}:
+            cached = goal_cls
+        else:
+            (task_cls,) = goal_cls.__bases__
+            base = type(task_cls.__name__, (task_cls,), {"_initialize_simulation": _initialize_from_cache})
+            cached = type(goal_cls.__name__, (base,), {"__init__": vars(goal_cls)["__init__"]})
+        _CACHED_CLASSES[goal_cls] = cached
+    return cached
+
+
 def _make_metaworld_env(task: str):
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE
 
-    env = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-goal-observable"]()
+    env = _with_model_cache(ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{task}-goal-observable"])()
     # The goal-observable classes freeze the layout drawn at construction; unfreeze it and draw
     # layouts from the env's own seeded RNG (env.seed) instead of NumPy's global one.
     env._freeze_rand_vec = False
