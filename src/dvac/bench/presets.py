@@ -45,11 +45,12 @@ SMOKE_PEERS = (
 )
 """One method of each peer family, for the smoke preset."""
 
-MULTIMODAL_TASKS = ("push-v3", "pick-place-v3", "reach-v3", "assembly-v3")
+MULTIMODAL_TASKS = ("push-v3", "pick-place-v3", "reach-v3", "assembly-v3", "sweep-into-v3")
 """The multimodal presets' tasks: those of the quick tasks and of the tasks where a route is chosen on a transport
-leg (a free reach; carrying the wrench to the peg) on which both modes of K = 2 succeed on >= 90 % of 30 layouts
-under the collection's DART noise. Left out, measured: peg-insert-side (right detour 22/30), hammer (left detour
-18/30) and basketball (left 22/30, right 18/30) (README, "Multimodal demonstrations")."""
+leg (a free reach; carrying the wrench to the peg; sweeping the puck into the hole) on which every mode of K = 2
+and K = 3 succeeds on >= 90 % of 30 layouts under the collection's DART noise. Left out, measured: peg-insert-side
+(right detour 22/30), hammer (left detour 18/30), basketball (left 22/30, right 18/30), bin-picking (left 24/30,
+right 19/30) and push-back (left 20/30, right 22/30) (README, "Multimodal demonstrations")."""
 
 MULTIMODAL_METHODS = (
     *(f"fixed-{n}" for n in DENSE_FIXED),

@@ -97,6 +97,12 @@ MODE_TASKS: dict[str, _TaskModes] = {
     "hammer-v3": _TaskModes("object_moved", lambda o: np.array([0.05, 0.71, 0.16])),
     # Carry the ball to the expert's point above the hoop.
     "basketball-v3": _TaskModes("object_moved", lambda o: np.array([o[-3], 0.875, 0.35])),
+    # Carry the cube from one bin to the goal in the other.
+    "bin-picking-v3": _TaskModes("object_moved", _goal),
+    # Sweep the puck across the table into the hole.
+    "sweep-into-v3": _TaskModes("object_moved", _goal),
+    # Pull the puck back toward the goal.
+    "push-back-v3": _TaskModes("object_moved", _goal),
 }
 """Tasks that have modes, with their choice points (see the module docstring)."""
 
