@@ -328,3 +328,16 @@ def test_a_training_recipe_that_cannot_run_is_refused_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="warmup_steps must be <= steps=10, got warmup_steps=50"):
         run_bench(preset, tmp_path / "run", progress=False)
     assert not (tmp_path / "run").exists()  # not after collecting the demonstrations
+
+
+def test_the_summary_table_widens_its_method_column_for_a_long_name():
+    """A gate's 18-character name keeps the columns aligned; names of 16 or fewer keep today's layout."""
+    from dvac.cli import _table
+
+    row = {"task": "push-v3", "condition": "clean", "episodes": 3, "success_rate": 0.5, "success_ci95": [0.1, 0.9],
+           "replans_mean": 3.0, "exec_len_mean": 4.0}
+    long = _table({"rows": [{**row, "method": "fixed-4"}, {**row, "method": "gate-1a2b3c4d-c0.5"}]}).splitlines()
+    assert len({len(line) for line in long}) == 1  # header, rule and both rows equally wide
+    assert long[2].index(" 3 ") == long[3].index(" 3 ")
+    short = _table({"rows": [{**row, "method": "fixed-4"}]}).splitlines()
+    assert short[0].index(" n ") == 24 + 1 + 10 + 1 + 16 + 1 + 2

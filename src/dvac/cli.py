@@ -472,13 +472,15 @@ def _run(cmd: Any) -> int:
 
 
 def _table(summary: dict[str, Any]) -> str:
-    """A concise fixed-width table of the summary rows."""
-    head = f"{'task':24s} {'condition':10s} {'method':16s} {'n':>4s} {'success':>8s} {'95% CI':>13s} {'replans':>8s} {'exec len':>8s}"
+    """A concise fixed-width table of the summary rows (the method column as wide as its longest name, 16 at least)."""
+    rows = summary.get("rows", [])
+    w = max([16, *(len(r["method"]) for r in rows)])
+    head = f"{'task':24s} {'condition':10s} {'method':{w}s} {'n':>4s} {'success':>8s} {'95% CI':>13s} {'replans':>8s} {'exec len':>8s}"
     lines = [head, "-" * len(head)]
-    for r in summary.get("rows", []):
+    for r in rows:
         lo, hi = r["success_ci95"]
         lines.append(
-            f"{r['task']:24s} {r['condition']:10s} {r['method']:16s} {r['episodes']:4d} {r['success_rate']:8.2f} "
+            f"{r['task']:24s} {r['condition']:10s} {r['method']:{w}s} {r['episodes']:4d} {r['success_rate']:8.2f} "
             f"{f'[{lo:.2f}, {hi:.2f}]':>13s} {r['replans_mean']:8.1f} {r['exec_len_mean']:8.2f}"
         )
     return "\n".join(lines)
