@@ -372,7 +372,8 @@ def omitted_axes(data: CaseData) -> dict[str, str]:
     return {"nfe": f"episodes of {methods} call the policy but report NFE 0: the NFE axis is left out"}
 
 
-def _ci(samples: np.ndarray) -> list[float] | None:
+def percentile_ci(samples: np.ndarray) -> list[float] | None:
+    """The 2.5 / 97.5 percentiles of the finite resamples (B,); None when fewer than max(10, B / 2) are finite."""
     finite = samples[np.isfinite(samples)]
     if finite.size < max(10, samples.size // 2):  # too few usable resamples for a percentile interval
         return None
@@ -383,7 +384,7 @@ def _ci(samples: np.ndarray) -> list[float] | None:
 def _gap_entry(at: np.ndarray, gap: np.ndarray, pos: np.ndarray, i: int, at_name: str) -> dict[str, Any]:
     """Column ``i`` of (1 + B, M) arrays: the point estimate (row 0) and the resamples' CI."""
     finite = bool(np.isfinite(gap[0, i]))
-    return {at_name: float(at[0, i]), "gap": float(gap[0, i]), "ci95": _ci(gap[1:, i]) if finite else None,
+    return {at_name: float(at[0, i]), "gap": float(gap[0, i]), "ci95": percentile_ci(gap[1:, i]) if finite else None,
             "position": POSITION_NAMES[int(pos[0, i])] if finite else None}
 
 
@@ -466,12 +467,12 @@ def case_frontier(data: CaseData, *, resamples: int = DEFAULT_RESAMPLES, seed: i
         finite = bool(np.isfinite(gap["xfit"][0, i]))
         row["xfit"] = None if not fixed.size or halves is None else {
             "success_at_cost": float(out["success"][0, i] - gap["xfit"][0, i]), "gap": float(gap["xfit"][0, i]),
-            "ci95": _ci(gap["xfit"][1:, i]) if finite else None}
+            "ci95": percentile_ci(gap["xfit"][1:, i]) if finite else None}
         row["null"] = None if random_.size < 2 or roles[i] == NULL_MODEL else _gap_entry(
             at["null"], gap["null"], pos["null"], i, "success_at_n_exec")
         row["vs_baseline"] = None if base is None else {
             "baseline": baseline, "d_success": float(gap["d_success"][0, i]),
-            "d_success_ci95": _ci(gap["d_success"][1:, i]), "d_calls_pct": float(gap["d_calls_pct"][0, i])}
+            "d_success_ci95": percentile_ci(gap["d_success"][1:, i]), "d_calls_pct": float(gap["d_calls_pct"][0, i])}
         methods[name] = row
 
     point = case_means(data, weights[:1])
@@ -517,7 +518,7 @@ def pool_cases(cases: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 result = None
             else:
                 boot = np.mean(np.stack([c["boot"][name][key] for c in used]), axis=0)
-                result = {"gap": float(np.mean(points)), "ci95": _ci(boot), "cases": len(used)}
+                result = {"gap": float(np.mean(points)), "ci95": percentile_ci(boot), "cases": len(used)}
             if key in ("null", "xfit"):
                 entry[key] = result
             else:

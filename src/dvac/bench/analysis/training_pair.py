@@ -41,6 +41,8 @@ from dvac.bench.analysis.frontier import (
     case_data,
     case_frontier,
     case_means,
+    percentile_ci,
+    pool_cases,
     resample_weights,
 )
 from dvac.bench.analysis.run import Run, unique
@@ -86,13 +88,6 @@ def check_pairable(multimodal: Run, control: Run) -> None:
                              f"{sorted(set(seeds_a) ^ set(seeds_b))[:5]})")
 
 
-def _ci(samples: np.ndarray) -> list[float] | None:
-    finite = samples[np.isfinite(samples)]
-    if finite.size < max(10, samples.size // 2):
-        return None
-    return [float(np.percentile(finite, 2.5)), float(np.percentile(finite, 97.5))]
-
-
 def _gap(entry: Mapping[str, Any] | None) -> dict[str, Any] | None:
     return None if entry is None else {"gap": entry["gap"], "ci95": entry["ci95"]}
 
@@ -104,9 +99,10 @@ def _side(method: Mapping[str, Any]) -> dict[str, Any]:
             "xfit": _gap(method["xfit"]), "null": _gap(method["null"])}
 
 
-def _paired_case(run_a: Run, run_b: Run, case: tuple[str, str, int], resamples: int,
-                 seed: int) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]]]:
-    """One case: both trainings' rows and the paired differences; also the resampled differences (for pooling)."""
+def _paired_case(run_a: Run, run_b: Run, case: tuple[str, str, int], resamples: int, seed: int
+                 ) -> tuple[dict[str, Any], dict[str, dict[str, np.ndarray]], dict[str, dict[str, Any]]]:
+    """One case: both trainings' rows and the paired differences; also the resampled differences and each
+    side's :func:`~dvac.bench.analysis.frontier.case_frontier` (for pooling)."""
     task, condition, train_seed = case
     data, frontier = {}, {}
     for side, run in zip(_SIDES, (run_a, run_b), strict=True):
@@ -124,7 +120,7 @@ def _paired_case(run_a: Run, run_b: Run, case: tuple[str, str, int], resamples: 
         fa, fb = frontier["multimodal"], frontier["control"]
         row = {side: _side(frontier[side]["methods"][name]) for side in _SIDES}
         d_success = success["multimodal"][:, i] - success["control"][:, i]
-        diff: dict[str, Any] = {"success": {"diff": float(d_success[0]), "ci95": _ci(d_success[1:])}}
+        diff: dict[str, Any] = {"success": {"diff": float(d_success[0]), "ci95": percentile_ci(d_success[1:])}}
         boot[name] = {"success": d_success[1:]}
         for key, axis in (("frontier", HEADLINE_AXIS), ("xfit", "xfit"), ("null", "null")):
             ga, gb = row["multimodal"][key], row["control"][key]
@@ -132,14 +128,14 @@ def _paired_case(run_a: Run, run_b: Run, case: tuple[str, str, int], resamples: 
                 diff[key] = None
                 continue
             d = fa["boot"][name][axis] - fb["boot"][name][axis]
-            diff[key] = {"diff": float(ga["gap"] - gb["gap"]), "ci95": _ci(d)}
+            diff[key] = {"diff": float(ga["gap"] - gb["gap"]), "ci95": percentile_ci(d)}
             boot[name][key] = d
         row["diff"] = diff
         row["kind"] = a.kinds[i]
         row["role"] = kind_role(a.kinds[i])
         methods[name] = row
     return ({"task": task, "condition": condition, "train_seed": train_seed, "n_seeds": int(a.seeds.size),
-             "methods": methods}, boot)
+             "methods": methods}, boot, frontier)
 
 
 def _pool(cases: Sequence[Mapping[str, Any]], boots: Sequence[Mapping[str, Mapping[str, np.ndarray]]]
@@ -164,7 +160,7 @@ def _pool(cases: Sequence[Mapping[str, Any]], boots: Sequence[Mapping[str, Mappi
                 diff[key] = None
                 continue
             diff[key] = {"diff": float(np.mean([u["diff"] for u, _ in used])),
-                         "ci95": _ci(np.mean(np.stack([s for _, s in used]), axis=0))}
+                         "ci95": percentile_ci(np.mean(np.stack([s for _, s in used]), axis=0))}
         entry["diff"] = diff
         pooled[name] = entry
     return pooled
@@ -189,21 +185,18 @@ def compare_trainings(multimodal: Run, control: Run, *, resamples: int = DEFAULT
         multimodal run's windows); ``step_matched``: per case, :func:`step_matched_contrast` rows;
         ``step_matched_pooled``: the same over every case's layouts.
     """
-    from dvac.bench.analysis.frontier import pool_cases
-    from dvac.bench.analysis.summary import frontier_cases
-
     check_pairable(multimodal, control)
     num_modes = run_num_modes(multimodal)
-    cases, boots = [], []
+    cases, boots, frontiers = [], [], {side: [] for side in _SIDES}
     for case in unique(key.case for key in multimodal.units):
-        entry, boot = _paired_case(multimodal, control, case, resamples, seed)
+        entry, boot, frontier = _paired_case(multimodal, control, case, resamples, seed)
         cases.append(entry)
         boots.append(boot)
-    pooled_gaps = {}
-    for side, run in zip(_SIDES, (multimodal, control), strict=True):
-        pooled_gaps[side] = {p["method"]: {"frontier": p["frontier"][HEADLINE_AXIS], "xfit": p.get("xfit"),
-                                           "null": p.get("null")}
-                             for p in pool_cases(frontier_cases(run, resamples=resamples, seed=seed))}
+        for side in _SIDES:
+            frontiers[side].append(frontier[side])
+    pooled_gaps = {side: {p["method"]: {"frontier": p["frontier"][HEADLINE_AXIS], "xfit": p.get("xfit"),
+                                        "null": p.get("null")} for p in pool_cases(frontiers[side])}
+                   for side in _SIDES}
 
     max_steps = int(multimodal.config.get("max_episode_steps", 300))
     templates = dict(templates or {})

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from dvac.bench.report.choice_window_blocks import _with_ci
+from dvac.bench.report.headline_text import fmt_gap
 from dvac.bench.report.render import Block, fmt, render_html, render_markdown, table
 from dvac.execution import FIXED
 
@@ -22,11 +23,8 @@ TRAINING_PAIR_FILES = ("training_pair.json", "training_pair.md", "training_pair.
 
 
 def _gap(entry: Mapping[str, Any] | None, key: str = "gap") -> str:
-    if not entry or entry.get(key) is None:
-        return "–"
-    ci = entry.get("ci95")
-    text = f"{float(entry[key]):+.2f}"
-    return text + (f" [{float(ci[0]):+.2f}, {float(ci[1]):+.2f}]" if ci else " [no CI]")
+    """A gap (or a difference, ``key="diff"``) with its CI, as every report table writes one."""
+    return fmt_gap(None, None) if not entry else fmt_gap(entry.get(key), entry.get("ci95"))
 
 
 def _outcome(side: Mapping[str, Any]) -> str:
@@ -87,10 +85,10 @@ _MECHANISM_HEADERS = ("method", "layouts", "V_total in window K>1", "V_total in 
                       "N_exec in − out K>1", "N_exec in − out K=1", "switches / ep K>1", "switches / ep K=1")
 
 
-def _window_rows(summary: Mapping[str, Any], case: tuple[str, str, int] | None) -> dict[str, Mapping[str, Any]]:
-    """method -> choice-window row of one case of a run's block (or, for ``case=None``, nothing)."""
+def _window_rows(summary: Mapping[str, Any], case: tuple[str, str, int]) -> dict[str, Mapping[str, Any]]:
+    """method -> choice-window row of one case of a run's block."""
     for c in summary.get("cases", []):
-        if case is not None and (c["task"], c["condition"], c["train_seed"]) == case:
+        if (c["task"], c["condition"], c["train_seed"]) == case:
             return {r["method"]: r for r in c["rows"]}
     return {}
 
