@@ -39,6 +39,23 @@ WALL_CLOCK = re.compile(rb'"(inference_time_s|sim_time_s)":[-+.0-9eE]+,')
 """The two fields of an episode record that measure time, not behaviour: removed before comparing bytes."""
 
 
+LOOKAHEAD_POLICY = {"obs_dim": 39, "action_dim": 4, "chunk_size": 16, "width": 32, "depth": 1, "num_heads": 2,
+                    "num_steps": 3}
+"""A tiny H = 16 policy of the MetaWorld shapes, for the look-ahead (oracle) tests."""
+
+
+def save_shaped_policy(path: Path, config: PolicyConfig, *, seed: int = 0) -> Path:
+    """A FlowPolicy of ``config`` with seeded noise (std 0.3) added to its initial weights, saved at ``path``
+    (adaLN-Zero starts as v = 0: the noise gives the untrained field some shape)."""
+    torch.manual_seed(seed)
+    model = FlowPolicy(config)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    save_checkpoint(model, config, path)
+    return path
+
+
 def strip_wall_clock(data: bytes) -> bytes:
     """An episode file's (or line's) bytes without its wall-clock fields."""
     return WALL_CLOCK.sub(b"", data)

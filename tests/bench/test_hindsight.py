@@ -177,19 +177,15 @@ def test_hindsight_refuses_latency_and_short_chunks():
 @pytest.fixture(scope="module")
 def checkpoint_with_weak(tmp_path_factory):
     """A tiny untrained H = 16 policy of the MetaWorld shapes, with a (different) weak checkpoint beside it."""
-    torch = pytest.importorskip("torch")
-    from dvac.bench.policy import FlowPolicy, PolicyConfig, save_checkpoint
+    pytest.importorskip("torch")
+    from bench.policies import LOOKAHEAD_POLICY, save_shaped_policy
+    from dvac.bench.policy import PolicyConfig
     from dvac.bench.train import WEAK_CHECKPOINT_DIR
 
-    config = PolicyConfig(obs_dim=39, action_dim=4, chunk_size=16, width=32, depth=1, num_heads=2, num_steps=3)
+    config = PolicyConfig(**LOOKAHEAD_POLICY)
     path = tmp_path_factory.mktemp("ckpt") / "policy"
     for seed, where in ((0, path), (1, path / WEAK_CHECKPOINT_DIR)):
-        torch.manual_seed(seed)
-        model = FlowPolicy(config)
-        with torch.no_grad():
-            for p in model.parameters():  # adaLN-Zero starts as v = 0: give the untrained field some shape
-                p.add_(0.3 * torch.randn_like(p))
-        save_checkpoint(model, config, where)
+        save_shaped_policy(where, config, seed=seed)
     return path
 
 

@@ -88,18 +88,11 @@ def test_labelling_seeds_stay_in_the_training_range() -> None:
 
 @pytest.fixture(scope="module")
 def tiny_checkpoint(tmp_path_factory):
-    torch = pytest.importorskip("torch")
-    from dvac.bench.policy import FlowPolicy, PolicyConfig, save_checkpoint
+    pytest.importorskip("torch")
+    from bench.policies import LOOKAHEAD_POLICY, save_shaped_policy
+    from dvac.bench.policy import PolicyConfig
 
-    config = PolicyConfig(obs_dim=39, action_dim=4, chunk_size=16, width=32, depth=1, num_heads=2, num_steps=3)
-    path = tmp_path_factory.mktemp("ckpt") / "policy"
-    torch.manual_seed(0)
-    model = FlowPolicy(config)
-    with torch.no_grad():
-        for p in model.parameters():  # adaLN-Zero starts as v = 0: give the untrained field some shape
-            p.add_(0.3 * torch.randn_like(p))
-    save_checkpoint(model, config, path)
-    return path
+    return save_shaped_policy(tmp_path_factory.mktemp("ckpt") / "policy", PolicyConfig(**LOOKAHEAD_POLICY))
 
 
 def test_a_labelling_run_end_to_end(tmp_path, tiny_checkpoint) -> None:
