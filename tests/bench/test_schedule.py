@@ -51,3 +51,18 @@ def test_evaluate_units_hands_the_runner_the_schedule(tmp_path):
     runner = _Recorder()
     evaluate_units(units, runner, progress=False)
     assert runner.order == [u.key for u in schedule(units)]
+
+
+def test_a_hindsight_oracle_costs_what_its_look_ahead_does(tmp_path):
+    """Its first-K seeds, candidates x look-ahead steps and replicates set its cost; a plain method's are untouched."""
+    unit = _quick_units(tmp_path)[0]
+    assert len(unit.seeds) > 10
+
+    def cost(method: str) -> float:
+        return unit_cost(dataclasses.replace(unit, method=method))
+
+    full = cost("oracle-hindsight")
+    assert cost("oracle-hindsight-k10") == full * 10 / len(unit.seeds)  # only 10 seeds are evaluated
+    assert cost("oracle-hindsight-e4") == 4 * full  # R look-aheads per candidate
+    assert cost("oracle-hindsight-h16") == full / 2  # 16 look-ahead steps instead of 32
+    assert cost("fixed-4") == len(unit.seeds) * (1.0 + 4.0 / 4)

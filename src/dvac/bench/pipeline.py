@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 from dvac.execution import MethodSpec, parse_method
 from dvac.execution.gate_store import gate_document, resolve_gates, store_gates
+from dvac.execution.oracle import HindsightConfig
 from dvac.records import package_versions, read_jsonl
 from dvac.rundir import PlannedUnit, check_kind, lock_run_dir, write_plan, write_summary
 
@@ -381,7 +382,7 @@ def unit_cost(unit: WorkUnit) -> float:
     :data:`POLICY_COST`; a method that needs the simulator costs :data:`LOOKAHEAD_COST` steps per step."""
     spec = parse_method(unit.method)
     if spec.needs.simulator:
-        return len(unit.seeds) * LOOKAHEAD_COST
+        return _lookahead_cost(spec.config, len(unit.seeds))
     if spec.kind == "fixed":
         per_step = 1.0 / spec.config.n
     elif spec.kind in ("te", "oracle-shadow"):
@@ -389,6 +390,19 @@ def unit_cost(unit: WorkUnit) -> float:
     else:
         per_step = 0.25
     return len(unit.seeds) * (1.0 + POLICY_COST * spec.needs.samples * per_step)
+
+
+def _lookahead_cost(config: Any, seeds: int) -> float:
+    """:data:`LOOKAHEAD_COST` per seed, scaled for the hindsight oracles by what their look-ahead does: the
+    seeds they evaluate (``-k``), candidates x look-ahead steps against the default 5 x 32, and R replicates
+    (``-e``); another simulator-backed strategy costs :data:`LOOKAHEAD_COST` per seed."""
+    if not isinstance(config, HindsightConfig):
+        return seeds * LOOKAHEAD_COST
+    default = HindsightConfig()
+    if config.max_seeds is not None:
+        seeds = min(seeds, config.max_seeds)
+    work = len(config.candidates) * config.horizon / (len(default.candidates) * default.horizon)
+    return seeds * LOOKAHEAD_COST * work * (config.replicates or 1)
 
 
 def schedule(units: Sequence[WorkUnit]) -> list[WorkUnit]:
