@@ -392,7 +392,8 @@ class Label:
     episodes: int = 50
     """Training layouts per case (seeds below the evaluation seeds, disjoint from them)."""
     method: str = "oracle-label"
-    """The labelling oracle: 'oracle-label' with oracle-hindsight's options (e.g. oracle-label-h16)."""
+    """The labelling oracle: 'oracle-label' with oracle-hindsight's options (e.g. oracle-label-h16; oracle-label-e4:
+    labels of the expected outcome over 4 fresh-noise replicates, at 4x the look-ahead's cost)."""
     tasks: tuple[str, ...] | None = None
     """Label these tasks of the bench run only (default: every case)."""
     seed_offset: int = 0

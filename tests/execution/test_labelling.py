@@ -82,11 +82,35 @@ def test_labelling_family_names_and_needs():
         parse_method("oracle-label")
 
 
-def test_labelling_refuses_the_expected_outcome_oracle():
-    """Its labels are the realized look-ahead's outcomes; the expected oracle records others (replicate_*)."""
-    with labelling_registered(), pytest.raises(ValueError, match="unknown method"):
-        parse_method("oracle-label-e4")
-    with pytest.raises(ValueError, match="oracle-label records the realized look-ahead's outcomes, got replicates=4"):
-        LabellingOracle(Plan2D(), HindsightConfig(horizon=16, replicates=4), state_of=lambda env: None,
-                        make_env=LineEnv, noise_for=lambda s, t: np.zeros((16, 2)),
-                        replicate_noise_for=lambda *key: np.zeros((16, 2)), reseed_lookahead=lambda *key: None)
+def test_expected_outcome_labels_decide_as_the_expected_oracle_and_record_every_replicate():
+    """oracle-label-e<R>: the expected-outcome oracle's very decisions, its (R, candidates) outcomes per decision."""
+    replicate = {"replicate_noise_for": lambda seed, t, r, step: np.full((16, 2), 0.1 * r),
+                 "reseed_lookahead": lambda env, t, r: None}
+    seen = []
+    config = HindsightConfig(horizon=16, continuation=4, replicates=2)
+
+    def drive(cls, **kwargs):
+        live = LineEnv(goal=6.0)
+        ex = cls(Plan2D(), config, state_of=lambda env: live.get_state(), make_env=lambda: LineEnv(goal=6.0),
+                 noise_for=lambda seed, step: np.zeros((16, 2)), record=True, **replicate, **kwargs)
+        obs = np.array([[0.0, 0.0]])
+        for _ in range(24):
+            o, _, terminated, truncated, _ = live.step(ex.act({"observation": obs, "prev_observation": obs,
+                                                                "noise": np.zeros((1, 16, 2))})[0])
+            obs = o[None]
+            if terminated or truncated:
+                break
+        return ex
+
+    label, plain = drive(LabellingOracle, observer=seen.append), drive(HindsightOracle)
+    assert [(r.step, r.n_exec) for r in label.records] == [(r.step, r.n_exec) for r in plain.records]
+    for a, b in zip(label.records, plain.records, strict=True):
+        assert a.signals["replicate_reward"] == b.signals["replicate_reward"]
+        assert len(a.signals["replicate_reward"]) == 2 and len(a.signals["replicate_reward"][0]) == 5
+        assert "lookahead_reward" not in a.signals and len(a.signals["features"]) == len(FEATURE_NAMES)
+    assert len(seen) == len(label.records) and seen[0]["replicates"] == 2
+    assert seen[0]["reward"] == label.records[0].signals["replicate_reward"]
+    with labelling_registered():
+        spec = parse_method("oracle-label-e2-k10")
+        assert spec.config == parse_method("oracle-hindsight-e2-k10").config
+        assert spec.strategy(16)["replicates"] == 2 and spec.strategy(16)["kind"] == "oracle-label"

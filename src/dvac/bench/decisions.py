@@ -11,6 +11,11 @@ them); :func:`load_decisions` reads the
 Outcome of a candidate (the oracle's own order, :func:`dvac.execution.oracle.best_candidate`): success in the
 look-ahead first (earlier is better), else the MetaWorld reward at its last step. A decision's *short* arm is
 the best candidate with N <= ``short``, its *long* arm the best with N >= ``long``.
+
+Labels of the expected-outcome oracle (``oracle-label-e<R>``: every candidate judged over R replicates of fresh
+flow noise and condition RNG instead of the realized ones) read the same way, in its order
+(:func:`dvac.execution.oracle.expected_candidate`): the success rate over the replicates first, then the earlier
+mean success step, else the mean final reward. A table holds one kind of label: realized or expected with one R.
 """
 
 from __future__ import annotations
@@ -25,18 +30,23 @@ from typing import Any
 import numpy as np
 
 from dvac._validate import require_float, require_int
+from dvac.execution.oracle import expected_scores
 from dvac.records import canonical_json, read_jsonl
 from dvac.rundir import episodes_path
 
-__all__ = ["LABEL_SEED_BASE", "LABEL_KIND", "labelling_seeds", "Decisions", "load_decisions", "outcome_score",
-           "arms"]
+__all__ = ["LABEL_SEED_BASE", "LABEL_KIND", "MAX_REPLICATES", "labelling_seeds", "Decisions", "load_decisions",
+           "outcome_score", "arms"]
 
 LABEL_SEED_BASE = 500_000
 """First labelling layout seed (training range: below the evaluation seeds, above the demonstrations')."""
 LABEL_KIND = "oracle-label"
 """``strategy.kind`` of the labelling oracle's episodes."""
 _SUCCESS_SCORE = 1e6
-"""A success outscores any reward (MetaWorld's are 0..10); an earlier success outscores a later one."""
+"""A success outscores any reward (MetaWorld's are 0..10); an earlier success outscores a later one. Under R
+replicates a success rate r > 0 scores r * 1e6 - mean step: a rate 1/R higher outscores any step difference
+while 1e6 / R exceeds the look-ahead's length, hence :data:`MAX_REPLICATES`."""
+MAX_REPLICATES = 1000
+"""The most replicates whose success rates the scalar score orders exactly (1e6 / R > any look-ahead)."""
 
 
 def labelling_seeds(num_episodes: int, offset: int = 0) -> list[int]:
@@ -71,14 +81,32 @@ class Decisions:
     candidates: np.ndarray
     """int64 (K,) the candidate N (every decision of a table shares them)."""
     success_step: np.ndarray
-    """float64 (D, K): look-ahead step of the first success per candidate, nan where it did not succeed."""
+    """float64 (D, K): look-ahead step of the first success per candidate, nan where it did not succeed (expected
+    labels: the mean over the replicates that succeeded, nan where none did)."""
     reward: np.ndarray
-    """float64 (D, K): reward at the look-ahead's last step per candidate."""
+    """float64 (D, K): reward at the look-ahead's last step per candidate (expected labels: the mean over all
+    replicates)."""
     features: np.ndarray
     """float64 (D, F) in ``feature_names`` order."""
     feature_names: tuple[str, ...]
     fingerprint_sha256: str
     """SHA-256 of the sorted distinct episode fingerprints that produced the table (its provenance)."""
+    replicates: int | None = None
+    """None: the realized look-ahead's outcomes (``oracle-label``); R: the expected outcome over R fresh-noise
+    replicates (``oracle-label-e<R>``)."""
+    success_rate: np.ndarray | None = None
+    """float64 (D, K): share of the replicates whose look-ahead succeeded (realized labels: 1 where
+    ``success_step`` is finite, else 0, which is what None gives)."""
+
+    def __post_init__(self) -> None:
+        if self.replicates is not None:
+            require_int("replicates", self.replicates, low=1, high=MAX_REPLICATES)
+        if self.success_rate is None:
+            object.__setattr__(self, "success_rate", np.isfinite(np.asarray(self.success_step, dtype=np.float64))
+                               .astype(np.float64))
+        elif np.shape(self.success_rate) != np.shape(self.success_step):
+            raise ValueError(f"success_rate must have success_step's shape {np.shape(self.success_step)}, got "
+                             f"{np.shape(self.success_rate)}")
 
     def __len__(self) -> int:
         return int(self.step.size)
@@ -94,15 +122,23 @@ class Decisions:
         """The decisions ``rows`` (bool (D,) or indices)."""
         r = np.asarray(rows)
         pick = {name: getattr(self, name)[r] for name in ("task", "condition", "train_seed", "seed", "step", "n_exec",
-                                                           "success_step", "reward", "features")}
+                                                           "success_step", "reward", "features", "success_rate")}
         return Decisions(candidates=self.candidates, feature_names=self.feature_names,
-                         fingerprint_sha256=self.fingerprint_sha256, **pick)
+                         fingerprint_sha256=self.fingerprint_sha256, replicates=self.replicates, **pick)
 
 
-def outcome_score(success_step: np.ndarray, reward: np.ndarray) -> np.ndarray:
-    """(D, K) scalar in the oracle's order: ``1e6 - step`` for a success, else the final reward."""
+def outcome_score(success_step: np.ndarray, reward: np.ndarray, success_rate: np.ndarray | None = None) -> np.ndarray:
+    """(D, K) scalar in the oracle's order: ``1e6 - step`` for a success, else the final reward.
+
+    With ``success_rate`` (expected labels, (D, K)): ``rate * 1e6 - mean step`` where the rate is > 0, else
+    the mean reward: the order of :func:`dvac.execution.oracle.expected_candidate` (rate, then the earlier mean
+    step, then the reward where nothing succeeded); with rates of 0 and 1 it is the realized score."""
     s = np.asarray(success_step, dtype=np.float64)
-    return np.where(np.isfinite(s), _SUCCESS_SCORE - np.nan_to_num(s), np.asarray(reward, dtype=np.float64))
+    r = np.asarray(reward, dtype=np.float64)
+    if success_rate is None:
+        return np.where(np.isfinite(s), _SUCCESS_SCORE - np.nan_to_num(s), r)
+    rate = np.asarray(success_rate, dtype=np.float64)
+    return np.where(rate > 0, rate * _SUCCESS_SCORE - np.nan_to_num(s), r)
 
 
 def arms(decisions: Decisions, *, short: int = 4, long: int = 8, reward_margin: float = 0.5
@@ -111,8 +147,9 @@ def arms(decisions: Decisions, *, short: int = 4, long: int = 8, reward_margin: 
 
     Returns bool (D,) arrays: ``changes`` (some two candidates' outcomes differ at all: success, its step or
     the reward), ``differs`` (the best short and best long arm differ by a success, a success step, or a
-    reward gap > ``reward_margin`` when neither succeeds), ``short_better`` (``differs`` and the short arm
-    wins).
+    reward gap > ``reward_margin`` when neither succeeds; for expected labels by a success rate, a mean
+    success step, or a mean-reward gap > ``reward_margin`` when neither succeeds in any replicate),
+    ``short_better`` (``differs`` and the short arm wins).
     """
     short = require_int("short", short, low=1)
     long = require_int("long", long, low=short + 1)
@@ -120,9 +157,16 @@ def arms(decisions: Decisions, *, short: int = 4, long: int = 8, reward_margin: 
     c = decisions.candidates
     if not (c <= short).any() or not (c >= long).any():
         raise ValueError(f"candidates {c.tolist()} need some N <= short={short} and some N >= long={long}")
-    score = outcome_score(decisions.success_step, decisions.reward)
-    best_short, best_long = score[:, c <= short].max(axis=1), score[:, c >= long].max(axis=1)
-    success_short, success_long = best_short >= _SUCCESS_SCORE / 2, best_long >= _SUCCESS_SCORE / 2
+    score = outcome_score(decisions.success_step, decisions.reward, decisions.success_rate)
+    rate = np.asarray(decisions.success_rate, dtype=np.float64)
+
+    def best(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The arm's best score and whether its best candidate succeeded (in some replicate), (D,) each."""
+        column = np.argmax(score[:, mask], axis=1)[:, None]
+        return (np.take_along_axis(score[:, mask], column, axis=1)[:, 0],
+                np.take_along_axis(rate[:, mask], column, axis=1)[:, 0] > 0)
+
+    (best_short, success_short), (best_long, success_long) = best(c <= short), best(c >= long)
     gap = best_short - best_long
     differs = (success_short != success_long) | ((success_short & success_long) & (gap != 0)) | (
         ~success_short & ~success_long & (np.abs(gap) > reward_margin))
@@ -144,9 +188,10 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
 
     plan = read_plan(run_dir)
     cols: dict[str, list[Any]] = {k: [] for k in ("task", "condition", "train_seed", "seed", "step", "n_exec",
-                                                  "success_step", "reward", "features")}
+                                                  "success_step", "reward", "success_rate", "features")}
     candidates: list[int] | None = None
     names: list[str] | None = None
+    replicates: int | None = None
     fingerprints = []
     for key in (unit.key for unit in plan.units):
         for record in read_jsonl(episodes_path(run_dir, key)):
@@ -156,21 +201,39 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
             where = f"{episodes_path(run_dir, key)} seed {record.get('seed')}"
             if candidates is None:
                 candidates, names = list(strategy["candidates"]), list(strategy["features"])
+                replicates = strategy.get("replicates")
             elif list(strategy["candidates"]) != candidates or list(strategy["features"]) != names:
                 raise ValueError(f"{where}: candidates {strategy['candidates']} / features differ from the run's "
                                  f"first oracle-label unit ({candidates}): one table needs one schema")
+            elif strategy.get("replicates") != replicates:
+                raise ValueError(f"{where}: labelled with replicates={strategy.get('replicates')}, the run's first "
+                                 f"oracle-label unit with replicates={replicates} (None: the realized outcomes): one "
+                                 "table holds one kind of label")
             fingerprints.append(record.get("fingerprint"))
+            outcomes = ("lookahead_success_step", "lookahead_reward") if replicates is None else (
+                "replicate_success_step", "replicate_reward")
             for entry in record["trace"]:
-                if "features" not in entry or "lookahead_reward" not in entry:
-                    raise ValueError(f"{where}: trace entry at step {entry.get('step')} lacks features or outcomes")
+                if "features" not in entry or outcomes[1] not in entry:
+                    raise ValueError(f"{where}: trace entry at step {entry.get('step')} lacks features or outcomes "
+                                     f"({outcomes[1]})")
                 cols["task"].append(key.task)
                 cols["condition"].append(key.condition)
                 cols["train_seed"].append(key.train_seed)
                 cols["seed"].append(int(record["seed"]))
                 cols["step"].append(int(entry["step"]))
                 cols["n_exec"].append(int(entry["n_exec"]))
-                cols["success_step"].append([np.nan if s is None else float(s) for s in entry["lookahead_success_step"]])
-                cols["reward"].append([float(r) for r in entry["lookahead_reward"]])
+                if replicates is None:
+                    cols["success_step"].append([np.nan if s is None else float(s) for s in entry[outcomes[0]]])
+                    cols["reward"].append([float(r) for r in entry[outcomes[1]]])
+                    cols["success_rate"].append([0.0 if s is None else 1.0 for s in entry[outcomes[0]]])
+                else:
+                    rate, mean_step, mean_reward = expected_scores(entry[outcomes[0]], entry[outcomes[1]])
+                    if len(entry[outcomes[1]]) != replicates:
+                        raise ValueError(f"{where}: trace entry at step {entry.get('step')} holds "
+                                         f"{len(entry[outcomes[1]])} replicates, its strategy says {replicates}")
+                    cols["success_step"].append(np.where(rate > 0, mean_step, np.nan).tolist())
+                    cols["reward"].append(mean_reward.tolist())
+                    cols["success_rate"].append(rate.tolist())
                 cols["features"].append([float(x) for x in entry["features"]])
     if candidates is None or names is None:
         raise ValueError(f"the run at {str(run_dir)!r} has no {LABEL_KIND} episodes: run "
@@ -184,4 +247,5 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
         success_step=np.asarray(cols["success_step"], dtype=np.float64).reshape(-1, k),
         reward=np.asarray(cols["reward"], dtype=np.float64).reshape(-1, k),
         features=np.asarray(cols["features"], dtype=np.float64).reshape(-1, f), feature_names=tuple(names),
-        fingerprint_sha256=_fingerprint_sha256(fingerprints))
+        fingerprint_sha256=_fingerprint_sha256(fingerprints), replicates=replicates,
+        success_rate=np.asarray(cols["success_rate"], dtype=np.float64).reshape(-1, k))

@@ -2,7 +2,8 @@
 a plain-number artifact (:class:`dvac.execution.gate.GateModel`, JSON, no pickle).
 
 Label of a decision (:func:`dvac.bench.decisions.arms`): 1 when the best short arm (N <= ``short``) beats the
-best long arm (N >= ``long``) by a success, an earlier success, or a reward gap > ``reward_margin``; else 0
+best long arm (N >= ``long``) by a success, an earlier success, or a reward gap > ``reward_margin`` (on expected
+labels, ``oracle-label-e<R>``: by a success rate, an earlier mean success step, or a mean-reward gap); else 0
 (a tie goes to the long arm: it costs fewer calls). Model: scikit-learn's ``LogisticRegression`` (L2, ``C``,
 ``class_weight="balanced"``, so that p = 0.5 weighs both kinds of mistake alike whatever the base rate) on
 features standardised by the training decisions' mean and standard deviation. Leave-one-task-out writes one
@@ -69,6 +70,9 @@ def fit_gate(decisions: Decisions, *, short: int = 4, long: int = 8, reward_marg
         "label": {"short": short, "long": long, "reward_margin": reward_margin,
                   "rule": "1 when the best N <= short beats the best N >= long (oracle order), else 0"},
     }
+    if decisions.replicates is not None:  # realized labels keep the provenance (and artifact bytes) they had
+        provenance["label"]["outcomes"] = (f"expected over {decisions.replicates} fresh-noise look-ahead replicates "
+                                           "(success rate, mean success step, mean final reward)")
     return GateModel(feature_names=names, mean=mean, scale=scale, coef=model.coef_[0], intercept=float(model.intercept_[0]),
                      short_n=short, long_n=long, feature_config=FeatureConfig(), provenance=provenance)
 

@@ -1,9 +1,11 @@
 """The oracle-labelled decisions: the hindsight oracle, recording at every decision what a deployed rule sees.
 
-``oracle-label[-h<horizon>][-c<continuation>][-k<first K seeds>]`` (:class:`LabellingOracle`) decides exactly
-as ``oracle-hindsight`` with the same settings (it is the same executor; it only records more). Per decision
-its trace entry carries every candidate's look-ahead outcome (``lookahead_success_step``,
-``lookahead_reward``, the oracle's own signals) and ``features``: the zero-extra-NFE features of the committed
+``oracle-label[-h<horizon>][-c<continuation>][-e<replicates>][-k<first K seeds>]`` (:class:`LabellingOracle`)
+decides exactly as ``oracle-hindsight`` with the same settings (it is the same executor; it only records more).
+Per decision its trace entry carries every candidate's look-ahead outcome (``lookahead_success_step``,
+``lookahead_reward``, the oracle's own signals; with ``-e<R>``, the expected-outcome oracle's
+``replicate_success_step`` and ``replicate_reward``, (R, candidates) each: labels judged over R fresh-noise
+replicates, the fair target for a deployable rule) and ``features``: the zero-extra-NFE features of the committed
 chunk (:data:`dvac.execution.features.FEATURE_NAMES`, computed by the same
 :class:`~dvac.execution.features.FeatureTracker` the learned gate deploys with). An ``observer`` callable, if
 given, receives each decision as a dict as well (env id, step, candidates, outcomes, features): a hook that
@@ -39,14 +41,12 @@ class LabellingOracle(HindsightOracle):
     """:class:`~dvac.execution.oracle.HindsightOracle` that also records the decision's features.
 
     Args (beyond the oracle's): features: how they read a chunk. observer: called once per decision with
-    ``{"env_id", "episode", "step", "candidates", "success_step", "reward", "n_exec", "features"}``.
+    ``{"env_id", "episode", "step", "candidates", "success_step", "reward", "n_exec", "features"}`` (with
+    ``config.replicates`` = R, success_step and reward are (R, candidates) and ``"replicates": R`` is added).
     """
 
     def __init__(self, policy: ChunkPolicy, config: HindsightConfig, *, features: FeatureConfig | None = None,
                  observer: Callable[[dict[str, Any]], None] | None = None, **kwargs: Any) -> None:
-        if isinstance(config, HindsightConfig) and config.replicates is not None:
-            raise ValueError(f"oracle-label records the realized look-ahead's outcomes, got replicates="
-                             f"{config.replicates} (the expected-outcome oracle records replicate_* outcomes instead)")
         super().__init__(policy, config, **kwargs)
         self.tracker = FeatureTracker(self.num_envs, features or FeatureConfig())
         self.observer = observer
@@ -63,12 +63,15 @@ class LabellingOracle(HindsightOracle):
         signals = dict(plan.signals or {})
         signals["features"] = [row.tolist() for row in features]
         if self.observer is not None:
+            realized = self.config.replicates is None
+            steps, rewards = (("lookahead_success_step", "lookahead_reward") if realized else
+                              ("replicate_success_step", "replicate_reward"))
             for j, env in enumerate(env_ids):
-                self.observer({"env_id": int(env), "episode": int(self.episode[env]), "step": int(self.steps[env]),
-                               "candidates": list(self.config.candidates),
-                               "success_step": signals["lookahead_success_step"][j],
-                               "reward": signals["lookahead_reward"][j], "n_exec": int(plan.n_exec[j]),
-                               "features": dict(zip(FEATURE_NAMES, features[j].tolist(), strict=True))})
+                seen = {"env_id": int(env), "episode": int(self.episode[env]), "step": int(self.steps[env]),
+                        "candidates": list(self.config.candidates), "success_step": signals[steps][j],
+                        "reward": signals[rewards][j], "n_exec": int(plan.n_exec[j]),
+                        "features": dict(zip(FEATURE_NAMES, features[j].tolist(), strict=True))}
+                self.observer(seen if realized else {**seen, "replicates": self.config.replicates})
         return dataclasses.replace(plan, signals=signals)
 
     def _reset_strategy(self, env_ids: np.ndarray) -> None:
@@ -80,13 +83,15 @@ class LabellingOracle(HindsightOracle):
 
 
 class LabellingFamily:
-    """``oracle-label[-h<horizon>][-c<continuation>][-k<first K seeds>]``: oracle-hindsight plus features."""
+    """``oracle-label[-h<horizon>][-c<continuation>][-e<replicates>][-k<first K seeds>]``: oracle-hindsight plus
+    features."""
 
     kind = "oracle-label"
     role = ORACLE
-    examples = ("oracle-label", "oracle-label-k10")
-    syntax = "'oracle-label' with oracle-hindsight's options (e.g. oracle-label-k10): its decisions plus their features"
-    _pattern = re.compile(r"^oracle-label(?P<rest>(?:-h\d+)?(?:-c\d+)?(?:-k\d+)?)$")
+    examples = ("oracle-label", "oracle-label-k10", "oracle-label-e4")
+    syntax = ("'oracle-label' with oracle-hindsight's options (e.g. oracle-label-k10, or oracle-label-e4 for the "
+              "expected-outcome labels): its decisions plus their features")
+    _pattern = re.compile(r"^oracle-label(?P<rest>(?:-h\d+)?(?:-c\d+)?(?:-e\d+)?(?:-k\d+)?)$")
     _hindsight = HindsightFamily()
 
     def parse(self, name: str) -> HindsightConfig | None:
