@@ -134,3 +134,21 @@ def test_an_expected_labelling_run_end_to_end(tmp_path_factory):
     assert dec.replicates == 2 and len(dec) >= 1 and dec.features.shape == (len(dec), len(FEATURE_NAMES))
     assert set(np.unique(dec.success_rate)) <= {0.0, 0.5, 1.0}
     assert np.array_equal(np.isfinite(dec.success_step), dec.success_rate > 0)
+
+
+def test_labels_of_the_mean_criterion_read_the_mean_reward_and_do_not_mix(tmp_path):
+    key = UnitKey("a-v3", "clean", "oracle-label-rmean")
+    strategy = {"kind": "oracle-label", "candidates": CANDIDATES, "features": list(FEATURE_NAMES), "criterion": "mean"}
+    entry = {"step": 0, "n_exec": 1, "features": _zeros(), "lookahead_success_step": [None] * 5,
+             "lookahead_reward": [10.0, 10, 10, 10, 12], "lookahead_mean_reward": [9.0, 8, 7, 5, 2]}
+    append_jsonl(episodes_path(tmp_path, key), [{"seed": LABEL_SEED_BASE, "strategy": strategy, "trace": [entry],
+                                                "fingerprint": {}}])
+    units = [PlannedUnit(key, (LABEL_SEED_BASE,))]
+    write_plan(tmp_path, kind="eval", preset="oracle-label", config={}, versions={}, units=units)
+    dec = load_decisions(tmp_path)
+    assert dec.criterion == "mean" and dec.reward.tolist() == [[9.0, 8, 7, 5, 2]]
+    assert arms(dec)["short_better"].tolist() == [True]  # by the final reward the long arm would win
+    units.append(_write_unit(tmp_path, "b-v3", "oracle-label", None, [[([None] * 5, [0.0] * 5, _zeros())]]))
+    write_plan(tmp_path, kind="eval", preset="oracle-label", config={}, versions={}, units=units)
+    with pytest.raises(ValueError, match="criterion='final'.*criterion='mean'"):
+        load_decisions(tmp_path)

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from dvac._validate import require_float, require_int
-from dvac.execution.oracle import expected_scores
+from dvac.execution.oracle import CRITERIA, expected_scores
 from dvac.records import canonical_json, read_jsonl
 from dvac.rundir import episodes_path
 
@@ -84,8 +84,8 @@ class Decisions:
     """float64 (D, K): look-ahead step of the first success per candidate, nan where it did not succeed (expected
     labels: the mean over the replicates that succeeded, nan where none did)."""
     reward: np.ndarray
-    """float64 (D, K): reward at the look-ahead's last step per candidate (expected labels: the mean over all
-    replicates)."""
+    """float64 (D, K): reward at the look-ahead's last step per candidate, or its mean over the look-ahead's
+    steps under ``criterion="mean"`` (expected labels: the mean of that over all replicates)."""
     features: np.ndarray
     """float64 (D, F) in ``feature_names`` order."""
     feature_names: tuple[str, ...]
@@ -97,10 +97,15 @@ class Decisions:
     success_rate: np.ndarray | None = None
     """float64 (D, K): share of the replicates whose look-ahead succeeded (realized labels: 1 where
     ``success_step`` is finite, else 0, which is what None gives)."""
+    criterion: str = "final"
+    """The reward the labelling oracle judged by (``HindsightConfig.criterion``): ``"final"``, the look-ahead's
+    last step's; ``"mean"`` (``oracle-label-rmean``), its mean over the look-ahead's steps (``reward`` holds it)."""
 
     def __post_init__(self) -> None:
         if self.replicates is not None:
             require_int("replicates", self.replicates, low=1, high=MAX_REPLICATES)
+        if self.criterion not in CRITERIA:
+            raise ValueError(f"criterion must be one of {list(CRITERIA)}, got criterion={self.criterion!r}")
         if self.success_rate is None:
             object.__setattr__(self, "success_rate", np.isfinite(np.asarray(self.success_step, dtype=np.float64))
                                .astype(np.float64))
@@ -124,7 +129,8 @@ class Decisions:
         pick = {name: getattr(self, name)[r] for name in ("task", "condition", "train_seed", "seed", "step", "n_exec",
                                                            "success_step", "reward", "features", "success_rate")}
         return Decisions(candidates=self.candidates, feature_names=self.feature_names,
-                         fingerprint_sha256=self.fingerprint_sha256, replicates=self.replicates, **pick)
+                         fingerprint_sha256=self.fingerprint_sha256, replicates=self.replicates,
+                         criterion=self.criterion, **pick)
 
 
 def outcome_score(success_step: np.ndarray, reward: np.ndarray, success_rate: np.ndarray | None = None) -> np.ndarray:
@@ -192,6 +198,7 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
     candidates: list[int] | None = None
     names: list[str] | None = None
     replicates: int | None = None
+    criterion = "final"
     fingerprints = []
     for key in (unit.key for unit in plan.units):
         for record in read_jsonl(episodes_path(run_dir, key)):
@@ -201,7 +208,7 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
             where = f"{episodes_path(run_dir, key)} seed {record.get('seed')}"
             if candidates is None:
                 candidates, names = list(strategy["candidates"]), list(strategy["features"])
-                replicates = strategy.get("replicates")
+                replicates, criterion = strategy.get("replicates"), strategy.get("criterion", "final")
             elif list(strategy["candidates"]) != candidates or list(strategy["features"]) != names:
                 raise ValueError(f"{where}: candidates {strategy['candidates']} / features differ from the run's "
                                  f"first oracle-label unit ({candidates}): one table needs one schema")
@@ -209,9 +216,12 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
                 raise ValueError(f"{where}: labelled with replicates={strategy.get('replicates')}, the run's first "
                                  f"oracle-label unit with replicates={replicates} (None: the realized outcomes): one "
                                  "table holds one kind of label")
+            elif strategy.get("criterion", "final") != criterion:
+                raise ValueError(f"{where}: labelled by criterion={strategy.get('criterion', 'final')!r}, the run's "
+                                 f"first oracle-label unit by criterion={criterion!r}: one table holds one kind of label")
             fingerprints.append(record.get("fingerprint"))
-            outcomes = ("lookahead_success_step", "lookahead_reward") if replicates is None else (
-                "replicate_success_step", "replicate_reward")
+            prefix = "lookahead" if replicates is None else "replicate"
+            outcomes = (f"{prefix}_success_step", f"{prefix}_mean_reward" if criterion == "mean" else f"{prefix}_reward")
             for entry in record["trace"]:
                 if "features" not in entry or outcomes[1] not in entry:
                     raise ValueError(f"{where}: trace entry at step {entry.get('step')} lacks features or outcomes "
@@ -247,5 +257,5 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
         success_step=np.asarray(cols["success_step"], dtype=np.float64).reshape(-1, k),
         reward=np.asarray(cols["reward"], dtype=np.float64).reshape(-1, k),
         features=np.asarray(cols["features"], dtype=np.float64).reshape(-1, f), feature_names=tuple(names),
-        fingerprint_sha256=_fingerprint_sha256(fingerprints), replicates=replicates,
+        fingerprint_sha256=_fingerprint_sha256(fingerprints), replicates=replicates, criterion=criterion,
         success_rate=np.asarray(cols["success_rate"], dtype=np.float64).reshape(-1, k))

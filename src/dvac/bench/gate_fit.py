@@ -70,7 +70,9 @@ def fit_gate(decisions: Decisions, *, short: int = 4, long: int = 8, reward_marg
         "label": {"short": short, "long": long, "reward_margin": reward_margin,
                   "rule": "1 when the best N <= short beats the best N >= long (oracle order), else 0"},
     }
-    if decisions.replicates is not None:  # realized labels keep the provenance (and artifact bytes) they had
+    if decisions.criterion != "final":  # the default labels keep the provenance (and artifact bytes) they had
+        provenance["label"]["criterion"] = f"{decisions.criterion} reward over the look-ahead"
+    if decisions.replicates is not None:
         provenance["label"]["outcomes"] = (f"expected over {decisions.replicates} fresh-noise look-ahead replicates "
                                            "(success rate, mean success step, mean final reward)")
     return GateModel(feature_names=names, mean=mean, scale=scale, coef=model.coef_[0], intercept=float(model.intercept_[0]),

@@ -1,11 +1,11 @@
 """The oracle-labelled decisions: the hindsight oracle, recording at every decision what a deployed rule sees.
 
-``oracle-label[-h<horizon>][-c<continuation>][-e<replicates>][-k<first K seeds>]`` (:class:`LabellingOracle`)
+``oracle-label[-h<horizon>][-c<continuation>][-rmean][-e<replicates>][-k<first K seeds>]`` (:class:`LabellingOracle`)
 decides exactly as ``oracle-hindsight`` with the same settings (it is the same executor; it only records more).
 Per decision its trace entry carries every candidate's look-ahead outcome (``lookahead_success_step``,
 ``lookahead_reward``, the oracle's own signals; with ``-e<R>``, the expected-outcome oracle's
 ``replicate_success_step`` and ``replicate_reward``, (R, candidates) each: labels judged over R fresh-noise
-replicates, the fair target for a deployable rule) and ``features``: the zero-extra-NFE features of the committed
+replicates, the fair target for a deployable rule; under ``-rmean`` also the ``*_mean_reward`` it judged by) and ``features``: the zero-extra-NFE features of the committed
 chunk (:data:`dvac.execution.features.FEATURE_NAMES`, computed by the same
 :class:`~dvac.execution.features.FeatureTracker` the learned gate deploys with). An ``observer`` callable, if
 given, receives each decision as a dict as well (env id, step, candidates, outcomes, features): a hook that
@@ -42,7 +42,8 @@ class LabellingOracle(HindsightOracle):
 
     Args (beyond the oracle's): features: how they read a chunk. observer: called once per decision with
     ``{"env_id", "episode", "step", "candidates", "success_step", "reward", "n_exec", "features"}`` (with
-    ``config.replicates`` = R, success_step and reward are (R, candidates) and ``"replicates": R`` is added).
+    ``config.replicates`` = R, success_step and reward are (R, candidates) and ``"replicates": R`` is added;
+    reward is the one the oracle judged by: the mean over the look-ahead under ``-rmean``).
     """
 
     def __init__(self, policy: ChunkPolicy, config: HindsightConfig, *, features: FeatureConfig | None = None,
@@ -64,8 +65,9 @@ class LabellingOracle(HindsightOracle):
         signals["features"] = [row.tolist() for row in features]
         if self.observer is not None:
             realized = self.config.replicates is None
-            steps, rewards = (("lookahead_success_step", "lookahead_reward") if realized else
-                              ("replicate_success_step", "replicate_reward"))
+            prefix = "lookahead" if realized else "replicate"
+            judged = "mean_reward" if self.config.criterion == "mean" else "reward"  # what the oracle judged by
+            steps, rewards = f"{prefix}_success_step", f"{prefix}_{judged}"
             for j, env in enumerate(env_ids):
                 seen = {"env_id": int(env), "episode": int(self.episode[env]), "step": int(self.steps[env]),
                         "candidates": list(self.config.candidates), "success_step": signals[steps][j],
@@ -91,7 +93,7 @@ class LabellingFamily:
     examples = ("oracle-label", "oracle-label-k10", "oracle-label-e4")
     syntax = ("'oracle-label' with oracle-hindsight's options (e.g. oracle-label-k10, or oracle-label-e4 for the "
               "expected-outcome labels): its decisions plus their features")
-    _pattern = re.compile(r"^oracle-label(?P<rest>(?:-h\d+)?(?:-c\d+)?(?:-e\d+)?(?:-k\d+)?)$")
+    _pattern = re.compile(r"^oracle-label(?P<rest>(?:-h\d+)?(?:-c\d+)?(?:-rmean)?(?:-e\d+)?(?:-k\d+)?)$")
     _hindsight = HindsightFamily()
 
     def parse(self, name: str) -> HindsightConfig | None:

@@ -174,6 +174,8 @@ class ShadowFamily:
 
 # ----------------------------------------------------------------------------------------- hindsight
 HINDSIGHT_CANDIDATES = (1, 2, 4, 8, 16)
+CRITERIA = ("final", "mean")
+"""The hindsight oracle's reward criteria (:attr:`HindsightConfig.criterion`)."""
 
 
 @dataclass(frozen=True)
@@ -205,6 +207,10 @@ class HindsightConfig:
     """None: judge each candidate on the realized randomness (the rollout's own flow noise and the snapshot's
     condition RNG). R >= 1: the expected-outcome oracle, each candidate judged over R replicates of fresh
     flow noise and a fresh condition RNG (:func:`expected_candidate`), at R times the look-ahead's cost."""
+    criterion: str = "final"
+    """The reward a candidate that does not succeed is judged by: ``"final"``, MetaWorld's reward at the
+    look-ahead's last step; ``"mean"`` (``-rmean``), its mean over the look-ahead's steps (less tied to where the
+    look-ahead happens to end). Success within the look-ahead comes first under both."""
 
     def __post_init__(self) -> None:
         if not isinstance(self.candidates, tuple) or not self.candidates:
@@ -219,17 +225,22 @@ class HindsightConfig:
             require_int("max_seeds", self.max_seeds, low=1)
         if self.replicates is not None:
             require_int("replicates", self.replicates, low=1)
+        if self.criterion not in CRITERIA:
+            raise ValueError(f"criterion must be one of {list(CRITERIA)}, got criterion={self.criterion!r}")
 
 
 class HindsightFamily:
-    """``oracle-hindsight[-h<horizon>][-c<continuation>][-e<replicates>][-k<first K seeds>]``."""
+    """``oracle-hindsight[-h<horizon>][-c<continuation>][-rmean][-e<replicates>][-k<first K seeds>]``."""
 
     kind = "oracle-hindsight"
     role = ORACLE
-    examples = ("oracle-hindsight", "oracle-hindsight-k10", "oracle-hindsight-h16-c2-k1", "oracle-hindsight-e8-k10")
-    syntax = ("'oracle-hindsight' optionally -h<look-ahead steps> -c<continuation n> -e<R fresh-noise replicates: "
-              "the expected outcome> -k<first K seeds> (e.g. oracle-hindsight-k10, oracle-hindsight-e8-k10)")
-    _pattern = re.compile(r"^oracle-hindsight(?:-h(?P<h>\d+))?(?:-c(?P<c>\d+))?(?:-e(?P<e>\d+))?(?:-k(?P<k>\d+))?$")
+    examples = ("oracle-hindsight", "oracle-hindsight-k10", "oracle-hindsight-h16-c2-k1", "oracle-hindsight-e8-k10",
+                "oracle-hindsight-h64-rmean-k10")
+    syntax = ("'oracle-hindsight' optionally -h<look-ahead steps> -c<continuation n> -rmean (judged by the mean "
+              "reward over the look-ahead, not its last step's) -e<R fresh-noise replicates: the expected outcome> "
+              "-k<first K seeds> (e.g. oracle-hindsight-k10, oracle-hindsight-e8-k10)")
+    _pattern = re.compile(r"^oracle-hindsight(?:-h(?P<h>\d+))?(?:-c(?P<c>\d+))?(?:-r(?P<r>mean))?(?:-e(?P<e>\d+))?"
+                          r"(?:-k(?P<k>\d+))?$")
 
     def parse(self, name: str) -> HindsightConfig | None:
         m = self._pattern.match(name)
@@ -237,7 +248,8 @@ class HindsightFamily:
             return None
         return HindsightConfig(horizon=int(m["h"]) if m["h"] else 32, continuation=int(m["c"]) if m["c"] else 4,
                                max_seeds=int(m["k"]) if m["k"] else None,
-                               replicates=int(m["e"]) if m["e"] is not None else None)
+                               replicates=int(m["e"]) if m["e"] is not None else None,
+                               criterion=m["r"] or "final")
 
     def name(self, config: HindsightConfig) -> str:
         parts = ["oracle-hindsight"]
@@ -245,6 +257,8 @@ class HindsightFamily:
             parts.append(f"h{config.horizon}")
         if config.continuation != 4:
             parts.append(f"c{config.continuation}")
+        if config.criterion != "final":
+            parts.append(f"r{config.criterion}")
         if config.replicates is not None:
             parts.append(f"e{config.replicates}")
         if config.max_seeds is not None:
@@ -258,13 +272,19 @@ class HindsightFamily:
                     "continuation": config.continuation, "max_seeds": config.max_seeds, "deployable": False,
                     "score": "success in the look-ahead (earlier first), else MetaWorld reward at its last step",
                     "cost": {"policy_calls": "committed calls only", "nfe": "committed + every look-ahead call"}}
+        if config.criterion != "final":  # the default's strategy (and fingerprint) stay as they were
+            strategy = {**strategy, "criterion": config.criterion,
+                        "score": "success in the look-ahead (earlier first), else the mean MetaWorld reward over its "
+                                 "steps"}
         if config.replicates is None:  # the realized oracle's strategy (and fingerprint) stay as they were
             return strategy
+        reward = ("MetaWorld reward at the look-ahead's last step" if config.criterion == "final" else
+                  "of the MetaWorld reward's mean over the look-ahead's steps")
         return {**strategy, "replicates": config.replicates,
                 "noise": "fresh per replicate: flow noise keyed by (seed, decision step, replicate, step) and a "
                          "fresh condition RNG, not the rollout's",
                 "score": "over the replicates: success rate, then mean success step (earlier first), then mean "
-                         "MetaWorld reward at the look-ahead's last step",
+                         + reward,
                 "cost": {"policy_calls": "committed calls only",
                          "nfe": "committed + every look-ahead call (replicates x the realized look-ahead's)"}}
 
@@ -411,34 +431,38 @@ class HindsightOracle(ChunkExecutor):
             raise ValueError(f"candidates and continuation must be <= the chunk size H={horizon}, got {too_long}")
         observation, previous = _rows_of(self._obs, "observation", b), _rows_of(self._obs, "prev_observation", b)
         candidates, replicates = self.config.candidates, self.config.replicates
+        by_mean = self.config.criterion == "mean"
         n_exec = np.zeros(b, dtype=np.int64)
-        success_steps, rewards = [], []
+        success_steps, rewards, mean_rewards = [], [], []
         for j, env in enumerate(env_ids):
             prev = observation[j] if previous is None else previous[j]
-            steps, reward, nfe, queries = self._lookahead(int(env), actions[j], observation[j], prev)
+            steps, reward, mean_reward, nfe, queries = self._lookahead(int(env), actions[j], observation[j], prev)
             if replicates is None:
-                best = best_candidate(candidates, steps, reward)
+                best = best_candidate(candidates, steps, mean_reward if by_mean else reward)
             else:  # rows are (replicate, candidate), replicate-major
                 k = len(candidates)
                 steps = [steps[r * k:(r + 1) * k] for r in range(replicates)]
                 reward = [reward[r * k:(r + 1) * k] for r in range(replicates)]
-                best = expected_candidate(candidates, steps, reward)
+                mean_reward = [mean_reward[r * k:(r + 1) * k] for r in range(replicates)]
+                best = expected_candidate(candidates, steps, mean_reward if by_mean else reward)
             n_exec[j] = candidates[best]
             success_steps.append(steps)
             rewards.append(reward)
+            mean_rewards.append(mean_reward)
             self.nfe[env] += nfe
             self.queries[env] += queries
             self.samples[env] += queries
-        if replicates is None:
-            signals = {"lookahead_success_step": success_steps, "lookahead_reward": rewards}
-        else:
-            signals = {"replicate_success_step": success_steps, "replicate_reward": rewards}
+        prefix = "lookahead" if replicates is None else "replicate"
+        signals = {f"{prefix}_success_step": success_steps, f"{prefix}_reward": rewards}
+        if by_mean:  # recorded only where it is the criterion: the default's records stay as they were
+            signals[f"{prefix}_mean_reward"] = mean_rewards
         return Plan(n_exec=n_exec, signals=signals)
 
     def _lookahead(self, env: int, chunk: np.ndarray, obs: np.ndarray, prev: np.ndarray
-                   ) -> tuple[list[int | None], list[float], int, int]:
+                   ) -> tuple[list[int | None], list[float], list[float], int, int]:
         """Roll every candidate out from env's current state, in each world: the realized one, or each of the R
-        replicates (rows replicate-major: row r * C + c). (success steps, final rewards, NFE, queries), per row."""
+        replicates (rows replicate-major: row r * C + c). (success steps, final rewards, mean rewards over the
+        steps each row ran, NFE, queries), per row."""
         candidates, cont = self.config.candidates, self.config.continuation
         worlds = 1 if self.config.replicates is None else self.config.replicates
         rows = worlds * len(candidates)
@@ -458,6 +482,7 @@ class HindsightOracle(ChunkExecutor):
         done = [False] * rows
         success_step: list[int | None] = [None] * rows
         reward = [0.0] * rows
+        reward_sum, ran = [0.0] * rows, [0] * rows
         nfe = queries = 0
         for i in range(self.config.horizon):
             live = [c for c in range(rows) if not done[c]]
@@ -476,10 +501,13 @@ class HindsightOracle(ChunkExecutor):
             for c in live:
                 o, rew, terminated, truncated, info = sims[c].step(queues[c].pop(0))
                 before[c], current[c], reward[c] = current[c], np.asarray(o, dtype=np.float64), float(rew)
+                reward_sum[c] += reward[c]
+                ran[c] += 1
                 if info.get("success") and success_step[c] is None:
                     success_step[c] = i
                 done[c] = bool(terminated or truncated)
-        return success_step, reward, nfe, queries
+        mean_reward = [total / count if count else 0.0 for total, count in zip(reward_sum, ran, strict=True)]
+        return success_step, reward, mean_reward, nfe, queries
 
     def _noise(self, worlds: list[int], seed: int, decision_step: int, step: int) -> np.ndarray:
         """(len(worlds), H, A) flow noise of look-ahead rows at ``step``: the rollout's own noise of (seed, step)

@@ -127,7 +127,8 @@ def signal_map(decisions: Decisions, *, short: int = 4, long: int = 8, reward_ma
     return {"method": __doc__.split("\n\n")[0], "short": short, "long": long, "reward_margin": reward_margin,
             "resamples": resamples, "features": [*decisions.feature_names, DVAC_SCORE], "tasks": tasks,
             "pooled": pooled, "provenance": {"decisions_fingerprint_sha256": decisions.fingerprint_sha256,
-                                              "replicates": decisions.replicates}}
+                                              "replicates": decisions.replicates,
+                                              "criterion": decisions.criterion}}
 
 
 def signal_rows(result: Mapping[str, Any]) -> list[dict[str, Any]]:
