@@ -448,12 +448,17 @@ def _fit_gate(cmd: FitGate) -> None:
     from .execution.gate import GateModel
 
     names = []
-    for path in write_gates(cmd.run_dir, cmd.out, leave_one_task_out=cmd.leave_one_task_out, short=cmd.short,
-                            long=cmd.long, reward_margin=cmd.reward_margin, c=cmd.c):
+    written = write_gates(cmd.run_dir, cmd.out, leave_one_task_out=cmd.leave_one_task_out, short=cmd.short,
+                          long=cmd.long, reward_margin=cmd.reward_margin, c=cmd.c)
+    for path in written:
         model = GateModel.load(path)
         methods = [model.method_name(c) for c in GATE_COSTS]
         names += methods
         print(f"[dvac] gate: {path} (sha256 {model.sha256}): {' '.join(methods)}")
+    if cmd.leave_one_task_out:
+        sha8 = GateModel.load(written[0]).sha256[:8]
+        print(f"[dvac] leave-one-task-out, each task run with the artifact that left it out: "
+              f"{' '.join(f'gate-{sha8}-loto-c{c}' for c in GATE_COSTS)}")
     print(f"[dvac] evaluate them with: dvac eval ... --methods fixed-4 {names[0]} --gates {cmd.out} "
           f"(or dvac bench ... --methods ... --gates {cmd.out}; any cost knob C in [0, 1] runs)")
 

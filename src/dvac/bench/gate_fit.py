@@ -7,7 +7,8 @@ labels, ``oracle-label-e<R>``: by a success rate, an earlier mean success step, 
 (a tie goes to the long arm: it costs fewer calls). Model: scikit-learn's ``LogisticRegression`` (L2, ``C``,
 ``class_weight="balanced"``, so that p = 0.5 weighs both kinds of mistake alike whatever the base rate) on
 features standardised by the training decisions' mean and standard deviation. Leave-one-task-out writes one
-artifact per task, each fitted on the other tasks' decisions only.
+artifact per task, each fitted on the other tasks' decisions only and recording the all-task artifact's SHA-256,
+so that ``gate-<sha8 of gate.json>-loto-c<C>`` runs, on each task, the one that left it out.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 
 from dvac._validate import require_float
 from dvac.execution.features import FEATURE_NAMES, FeatureConfig
-from dvac.execution.gate import GateModel
+from dvac.execution.gate import ALL_TASKS_KEY, GateModel
 from dvac.records import atomic_write_json
 
 from .decisions import Decisions, arms, load_decisions
@@ -34,8 +35,11 @@ GATE_FILE = "gate.json"
 
 def fit_gate(decisions: Decisions, *, short: int = 4, long: int = 8, reward_margin: float = 0.5, c: float = 1.0,
              leave_out: str | None = None, features: Sequence[str] | None = None,
-             run_dir: str | None = None) -> GateModel:
+             run_dir: str | None = None, all_tasks: GateModel | None = None) -> GateModel:
     """Fit the gate on ``decisions`` (without task ``leave_out``'s); returns the model with its provenance.
+
+    ``all_tasks``: with ``leave_out``, the artifact of the same fit on every task, whose SHA-256 the held-out
+    artifact records (:data:`dvac.execution.gate.ALL_TASKS_KEY`): what ``gate-<sha8>-loto-c<C>`` resolves by.
 
     Raises ValueError when the training decisions hold only one label (nothing to learn), or when a named
     feature is unknown or ``leave_out`` is not one of the tasks.
@@ -70,6 +74,10 @@ def fit_gate(decisions: Decisions, *, short: int = 4, long: int = 8, reward_marg
         "label": {"short": short, "long": long, "reward_margin": reward_margin,
                   "rule": "1 when the best N <= short beats the best N >= long (oracle order), else 0"},
     }
+    if all_tasks is not None:
+        if leave_out is None:
+            raise ValueError("all_tasks names the all-task artifact of a leave-one-task-out fit: give leave_out too")
+        provenance[ALL_TASKS_KEY] = all_tasks.sha256
     if decisions.criterion != "final":  # the default labels keep the provenance (and artifact bytes) they had
         provenance["label"]["criterion"] = f"{decisions.criterion} reward over the look-ahead"
     if decisions.replicates is not None:
@@ -87,9 +95,10 @@ def write_gates(run_dir: str | os.PathLike[str], out: str | os.PathLike[str], *,
     if out.exists() and not out.is_dir():
         raise ValueError(f"out must be a directory, got out={str(out)!r}, which is a file")
     decisions = load_decisions(run_dir)
-    written = [atomic_write_json(out / GATE_FILE, fit_gate(decisions, run_dir=str(run_dir), **options).to_document())]
+    everything = fit_gate(decisions, run_dir=str(run_dir), **options)
+    written = [atomic_write_json(out / GATE_FILE, everything.to_document())]
     if leave_one_task_out:
         for task in sorted(set(decisions.task.tolist())):
-            model = fit_gate(decisions, leave_out=task, run_dir=str(run_dir), **options)
+            model = fit_gate(decisions, leave_out=task, run_dir=str(run_dir), all_tasks=everything, **options)
             written.append(atomic_write_json(out / f"gate-without-{task}.json", model.to_document()))
     return written

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dvac.execution import MethodSpec, parse_method
-from dvac.execution.gate_store import gate_document, resolve_gates, store_gates
+from dvac.execution.gate_store import gate_document, resolve_gates, store_gates, stored_documents
 from dvac.execution.oracle import HindsightConfig
 from dvac.records import package_versions, read_jsonl
 from dvac.rundir import PlannedUnit, check_kind, lock_run_dir, write_plan, write_summary
@@ -238,7 +238,7 @@ def train_and_evaluate(
     units = evaluation_units(preset, run_dir, checkpoints)
     if redo:
         prepare_units(units, redo=True)
-    store_gates(run_dir, [u.gate for u in units if u.gate is not None])
+    store_gates(run_dir, stored_documents((u.method, u.gate) for u in units))
     write_run_manifest(run_dir, "bench", preset, units)
     graph = job_graph(jobs, units)
     _log(
@@ -337,7 +337,7 @@ def evaluation_units(
                         env={"max_episode_steps": preset.max_episode_steps},
                         eval=eval_cfg,
                         train_seed=train_seed,
-                        gate=gate_document(spec.name),
+                        gate=gate_document(spec.name, task),
                     )
                 )
     return units
@@ -469,7 +469,7 @@ def _run_bench(preset: BenchPreset, run_dir: Path, *, n_workers: int, runner: Ru
             stage_s["train"], mark = time.time() - mark, time.time()
             units = evaluation_units(preset, run_dir, checkpoints)
             prepare_units(units, redo=redo)
-            store_gates(run_dir, [u.gate for u in units if u.gate is not None])
+            store_gates(run_dir, stored_documents((u.method, u.gate) for u in units))
             write_run_manifest(run_dir, "bench", preset, units)
             _log(
                 f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with {n_workers} "
@@ -614,7 +614,7 @@ def run_eval(
     with lock_run_dir(run_dir):
         check_kind(run_dir, "eval", way_out=_WAY_OUT)
         prepare_units(units, redo=redo)
-        store_gates(run_dir, [u.gate for u in units if u.gate is not None])
+        store_gates(run_dir, stored_documents((u.method, u.gate) for u in units))
         write_run_manifest(run_dir, "eval", preset, units)
         evaluate_units(units, runner, progress=progress)
         write_run_manifest(run_dir, "eval", preset, units, wall_time_s=time.time() - started)

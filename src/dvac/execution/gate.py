@@ -14,6 +14,13 @@ intercept, the two arms, the provenance of its fit; JSON, no pickle), so deployi
 artifact's SHA-256 names the method (its first 8 hex digits) and goes, whole, into every episode's strategy
 and so into its fingerprint.
 
+``gate-<sha8>-loto-c<C>`` is the *leave-one-task-out* form: sha8 names the artifact fitted on every labelled
+task (``dvac fit-gate --leave-one-task-out`` writes it beside one artifact per left-out task, each recording
+the all-task artifact's SHA-256); on a case of task T it runs the artifact of that fit that never saw T: the
+one fitted without T, or the all-task artifact itself where T was never labelled
+(:func:`held_out_artifact`). One method name spans the cases, so a run reports and pools it like any method,
+while each unit carries, runs and fingerprints its own case's artifact (``GateConfig.artifact``).
+
 One :class:`GateFamily` is registered (``dvac.execution.registry.ARTIFACT_FAMILIES``): it parses any
 ``gate-<sha8>-c<C>`` name by its syntax alone (a preset, a unit key, a recorded run need no artifact), and
 looks the artifact up among those *loaded* into the process only when it describes, checks or builds the
@@ -29,7 +36,7 @@ import hashlib
 import json
 import os
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,13 +51,17 @@ from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker, previous_rem
 from .naming import NUMBER, format_number
 
 __all__ = ["GATE_FORMAT", "GATE_NAME", "GATES", "GateModel", "GateConfig", "GateExecutor", "GateFamily", "gate_family",
-           "register_gate", "artifact_sha256"]
+           "register_gate", "artifact_sha256", "held_out_artifact", "ALL_TASKS_KEY"]
 
 GATE_FORMAT = "dvac-gate/1"
 """The artifact's ``format`` field (the loader refuses any other)."""
 
-GATE_NAME = re.compile(rf"^gate-([0-9a-f]{{8}})-c({NUMBER})$")
-"""A gate method's name: ``gate-<the artifact's first 8 hex digits of SHA-256>-c<C>``."""
+GATE_NAME = re.compile(rf"^gate-([0-9a-f]{{8}})(-loto)?-c({NUMBER})$")
+"""A gate method's name: ``gate-<the artifact's first 8 hex digits of SHA-256>[-loto]-c<C>`` (groups: sha8,
+the leave-one-task-out marker or None, C)."""
+
+ALL_TASKS_KEY = "all_tasks_artifact_sha256"
+"""The provenance field of a leave-one-task-out artifact: the SHA-256 of the all-task artifact of its fit."""
 
 
 def artifact_sha256(document: Mapping[str, Any]) -> str:
@@ -195,14 +206,57 @@ class GateConfig:
     """One gate method: the artifact (by its hash) and the cost knob."""
 
     sha8: str
-    """The artifact's first 8 hex digits of SHA-256 (lower case)."""
+    """The artifact's first 8 hex digits of SHA-256 (lower case); with ``loto``, the all-task artifact's."""
     cost: float
     """C in [0, 1]: the short arm runs when p > C."""
+    loto: bool = False
+    """Leave-one-task-out (``-loto``): run, on each case, the artifact of sha8's fit that never saw its task."""
+    artifact: str | None = None
+    """With ``loto``: the first 8 hex digits of the artifact this unit runs (its case's held-out one), set per
+    unit from what it carries (``WorkUnit.method_spec``); not part of the name. None: not resolved yet (such a
+    config names the method but neither describes nor builds it)."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.sha8, str) or not re.fullmatch(r"[0-9a-f]{8}", self.sha8):
-            raise ValueError(f"sha8 must be 8 lower-case hex digits, got sha8={self.sha8!r}")
+        for name in ("sha8", "artifact"):
+            value = getattr(self, name)
+            if (name == "sha8" or value is not None) and (
+                    not isinstance(value, str) or not re.fullmatch(r"[0-9a-f]{8}", value)):
+                raise ValueError(f"{name} must be 8 lower-case hex digits, got {name}={value!r}")
         require_float("cost", self.cost, low=0.0, high=1.0)
+        if not isinstance(self.loto, bool):
+            raise ValueError(f"loto must be a bool, got loto={self.loto!r}")
+        if self.artifact is not None and not self.loto:
+            raise ValueError(f"artifact is set only for a -loto gate, got artifact={self.artifact!r} with loto=False")
+
+    def run_sha8(self) -> str:
+        """The 8 hex digits of the artifact the method runs; ValueError for a -loto gate not yet resolved."""
+        if not self.loto:
+            return self.sha8
+        if self.artifact is None:
+            raise ValueError(f"gate-{self.sha8}-loto runs a different artifact on each task: resolve it for the "
+                             "unit's task first (dvac.execution.gate.held_out_artifact; WorkUnit.method_spec does)")
+        return self.artifact
+
+
+def held_out_artifact(all_tasks: GateModel, task: str, loaded: Iterable[GateModel]) -> GateModel:
+    """The artifact of ``all_tasks``'s fit that never saw ``task``: ``all_tasks`` itself when ``task`` is not
+    among its training tasks, else the one of ``loaded`` whose provenance names ``all_tasks``
+    (:data:`ALL_TASKS_KEY`) and leaves out ``task``.
+
+    Raises ValueError, naming the task and the fit, when it is a training task and no such artifact is loaded,
+    or when ``all_tasks`` is itself a leave-one-task-out artifact.
+    """
+    if all_tasks.provenance.get("left_out_task") is not None:
+        raise ValueError(f"gate {all_tasks.sha256[:8]} leaves out task {all_tasks.provenance['left_out_task']!r}: "
+                         "a -loto method names the artifact fitted on every task (dvac fit-gate's gate.json)")
+    if task not in list(all_tasks.provenance.get("tasks") or []):
+        return all_tasks
+    for model in loaded:
+        if model.provenance.get(ALL_TASKS_KEY) == all_tasks.sha256 and model.provenance.get("left_out_task") == task:
+            return model
+    raise ValueError(f"no leave-one-task-out artifact of gate {all_tasks.sha256[:8]} leaves out task {task!r} "
+                     f"(its tasks: {list(all_tasks.provenance.get('tasks') or [])}): fit with dvac fit-gate "
+                     "--leave-one-task-out and give its directory with --gates DIR")
 
 
 class GateFamily:
@@ -214,9 +268,10 @@ class GateFamily:
 
     kind = "gate"
     role = DEPLOYABLE
-    examples = ("gate-1a2b3c4d-c0.5",)
+    examples = ("gate-1a2b3c4d-c0.5", "gate-1a2b3c4d-loto-c0.5")
     syntax = ("'gate-<sha8>-c<C>' (a learned gate: the artifact whose SHA-256 starts with sha8, found by content "
-              "with --gates DIR or in RUN_DIR/gates; cost knob C in [0, 1])")
+              "with --gates DIR or in RUN_DIR/gates; cost knob C in [0, 1]; 'gate-<sha8>-loto-c<C>': on each "
+              "task, the artifact of sha8's fit that left that task out)")
 
     def __init__(self, *models: GateModel) -> None:
         self._models: dict[str, GateModel] = {}
@@ -260,19 +315,24 @@ class GateFamily:
         m = GATE_NAME.match(name)
         if not m:
             return None
-        return GateConfig(sha8=m.group(1), cost=float(m.group(2)))
+        return GateConfig(sha8=m.group(1), cost=float(m.group(3)), loto=m.group(2) is not None)
 
     def name(self, config: GateConfig) -> str:
-        return f"gate-{config.sha8}-c{format_number(config.cost)}"
+        return f"gate-{config.sha8}{'-loto' if config.loto else ''}-c{format_number(config.cost)}"
 
     def strategy(self, config: GateConfig, chunk_size: int) -> dict[str, Any]:
-        """The whole artifact goes into the record (and so into the episode fingerprint), with its hash."""
-        model = self.model(config.sha8)
-        return {"kind": self.kind, "cost": config.cost, "artifact_sha256": model.sha256,
-                "artifact": model.to_document()}
+        """The whole artifact the unit runs goes into the record (and so into the episode fingerprint), with its
+        hash; a -loto gate's also names the all-task artifact and the task left out."""
+        model = self.model(config.run_sha8())
+        strategy = {"kind": self.kind, "cost": config.cost, "artifact_sha256": model.sha256,
+                    "artifact": model.to_document()}
+        if config.loto:  # read from the artifact itself: a worker loads only what its unit carries
+            strategy["loto"] = {"all_tasks_artifact_sha256": model.provenance.get(ALL_TASKS_KEY, model.sha256),
+                                "left_out_task": model.provenance.get("left_out_task")}
+        return strategy
 
     def check(self, config: GateConfig, chunk_size: int) -> None:
-        model = self.model(config.sha8)
+        model = self.model(config.sha8 if config.artifact is None else config.artifact)
         if model.long_n > chunk_size:
             raise ValueError(f"method {self.name(config)!r} runs long_n={model.long_n} > the policy's chunk "
                              f"size H={chunk_size}")
@@ -282,7 +342,7 @@ class GateFamily:
         return Needs()
 
     def build(self, config: GateConfig, policy: ChunkPolicy, context: BuildContext) -> ChunkExecutor:
-        return GateExecutor(policy, self.model(config.sha8), config.cost, num_envs=context.num_envs,
+        return GateExecutor(policy, self.model(config.run_sha8()), config.cost, num_envs=context.num_envs,
                             record=context.record)
 
 

@@ -9,7 +9,10 @@ A gate method names its artifact by the first 8 hex digits of its SHA-256 (:mod:
   one that claims the gate format but does not hold a valid artifact is refused, naming the file;
 - a method that no file matches is refused, naming the method and every directory searched;
 - two different artifacts under the same 8 hex digits are refused, naming both files (the same artifact in
-  several files, e.g. ``--gates DIR`` and its copy in ``RUN_DIR/gates``, is one artifact).
+  several files, e.g. ``--gates DIR`` and its copy in ``RUN_DIR/gates``, is one artifact);
+- a leave-one-task-out method (``gate-<sha8>-loto-c<C>``) also loads every artifact of those directories that
+  records sha8's artifact as its all-task one: each case's unit then carries the one that left its task out
+  (:func:`gate_document` with the task, :func:`dvac.execution.gate.held_out_artifact`).
 
 :func:`store_gates` copies the resolved artifacts into ``RUN_DIR/gates/<sha256>.json`` (atomically), so a run
 is self-contained and resumes without ``--gates``. Work units carry the artifact's *document*, not a path
@@ -27,9 +30,10 @@ from typing import Any
 
 from ..records import atomic_write_json
 from ..rundir import GATES_DIR
-from .gate import GATE_FORMAT, GATE_NAME, GateModel, gate_family
+from .gate import ALL_TASKS_KEY, GATE_FORMAT, GATE_NAME, GateModel, gate_family, held_out_artifact
 
-__all__ = ["gate_sha8s", "find_gates", "resolve_gates", "store_gates", "gate_document", "load_carried_gate"]
+__all__ = ["gate_sha8s", "find_gates", "resolve_gates", "store_gates", "gate_document", "load_carried_gate",
+           "stored_documents"]
 
 
 def gate_sha8s(methods: Iterable[str]) -> dict[str, list[str]]:
@@ -111,7 +115,31 @@ def resolve_gates(methods: Iterable[str], gate_dirs: Sequence[str | os.PathLike[
     if run_dir is not None:
         dirs.append(Path(run_dir) / GATES_DIR)
     family = gate_family()
-    return {sha8: family.add(model) for sha8, (model, _) in find_gates(methods, dirs).items()}
+    methods = [str(m).strip() for m in methods]
+    loaded = {sha8: family.add(model) for sha8, (model, _) in find_gates(methods, dirs).items()}
+    loto = {m.group(1) for m in map(GATE_NAME.match, methods) if m is not None and m.group(2) is not None}
+    for sha8 in sorted(loto):
+        _load_left_out(loaded[sha8], dirs)
+    return loaded
+
+
+def _load_left_out(all_tasks: GateModel, dirs: Sequence[Path]) -> None:
+    """Load every artifact of ``dirs`` fitted without one task of ``all_tasks``'s fit; ValueError for two
+    different ones that leave out the same task (a task's held-out gate must be one artifact)."""
+    by_task: dict[str, tuple[GateModel, Path]] = {}
+    for directory in dirs:
+        if not directory.is_dir():
+            continue
+        for path, model in _artifacts_in(directory):
+            if model.provenance.get(ALL_TASKS_KEY) != all_tasks.sha256:
+                continue
+            task = str(model.provenance.get("left_out_task"))
+            seen = by_task.setdefault(task, (model, path))
+            if seen[0].sha256 != model.sha256:
+                raise ValueError(f"two different artifacts of gate {all_tasks.sha256[:8]}'s fit leave out task "
+                                 f"{task!r}: {str(seen[1])!r} and {str(path)!r}; keep one of them")
+    for model, _ in by_task.values():
+        gate_family().add(model)
 
 
 def store_gates(run_dir: str | os.PathLike[str], documents: Iterable[Mapping[str, Any]]) -> list[Path]:
@@ -132,11 +160,35 @@ def store_gates(run_dir: str | os.PathLike[str], documents: Iterable[Mapping[str
     return list(paths.values())
 
 
-def gate_document(method: str) -> dict[str, Any] | None:
-    """The loaded artifact document a unit of ``method`` carries to its worker; None for a method that is no
-    gate. Raises ValueError when the gate's artifact is not loaded (resolve it first)."""
+def gate_document(method: str, task: str | None = None) -> dict[str, Any] | None:
+    """The loaded artifact document a unit of ``method`` on ``task`` carries to its worker (a -loto gate's: the
+    one that left ``task`` out); None for a method that is no gate. Raises ValueError when the gate's artifact
+    is not loaded (resolve it first), or a -loto gate has no task or no artifact without it."""
     m = GATE_NAME.match(str(method).strip())
-    return None if m is None else gate_family().model(m.group(1)).to_document()
+    if m is None:
+        return None
+    family = gate_family()
+    model = family.model(m.group(1))
+    if m.group(2) is None:
+        return model.to_document()
+    if task is None:
+        raise ValueError(f"method {method!r} runs a different artifact on each task: give the unit's task")
+    return held_out_artifact(model, task, family.models.values()).to_document()
+
+
+def stored_documents(carried: Iterable[tuple[str, Mapping[str, Any] | None]]) -> list[Mapping[str, Any]]:
+    """What a run keeps in ``RUN_DIR/gates`` for its units, from (method, carried document) pairs: each carried
+    artifact, and for a -loto method also its all-task artifact (the method's name resolves through it, so a
+    resume without ``--gates`` finds it there)."""
+    out: list[Mapping[str, Any]] = []
+    for method, document in carried:
+        if document is None:
+            continue
+        out.append(document)
+        m = GATE_NAME.match(str(method).strip())
+        if m is not None and m.group(2) is not None:
+            out.append(gate_family().model(m.group(1)).to_document())
+    return out
 
 
 def load_carried_gate(method: str, document: Mapping[str, Any]) -> GateModel:
@@ -149,7 +201,10 @@ def load_carried_gate(method: str, document: Mapping[str, Any]) -> GateModel:
     if m is None:
         raise ValueError(f"a unit carries a gate artifact only for a gate-<sha8>-c<C> method, got method={method!r}")
     model = GateModel.from_document(document, where=f"the gate artifact carried by a unit of {method!r}")
-    if not model.sha256.startswith(m.group(1)):
-        raise ValueError(f"a unit of method {method!r} carries gate artifact sha256 {model.sha256}, which does not "
-                         f"start with {m.group(1)}")
+    named = model.sha256
+    if m.group(2) is not None and model.provenance.get("left_out_task") is not None:
+        named = str(model.provenance.get(ALL_TASKS_KEY, ""))  # a held-out artifact names its all-task one
+    if not named.startswith(m.group(1)):
+        raise ValueError(f"a unit of method {method!r} carries gate artifact sha256 {model.sha256}, which "
+                         + ("is no artifact of that fit" if m.group(2) else f"does not start with {m.group(1)}"))
     return gate_family().add(model)
