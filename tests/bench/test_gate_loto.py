@@ -3,7 +3,6 @@ carrying, running and fingerprinting the artifact of the fit that never saw its 
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from dvac.bench.evaluate import WorkUnit, run_unit, unit_fingerprint
@@ -19,8 +18,7 @@ from dvac.execution.gate_store import (
     resolve_gates,
     stored_documents,
 )
-from dvac.records import append_jsonl, read_jsonl
-from dvac.rundir import PlannedUnit, UnitKey, episodes_path, write_plan
+from dvac.records import read_jsonl
 
 COL = {n: i for i, n in enumerate(FEATURE_NAMES)}
 LABELLED = ("push-v3", "reach-v3")
@@ -28,30 +26,11 @@ LABELLED = ("push-v3", "reach-v3")
 
 @pytest.fixture(scope="module")
 def gates(tmp_path_factory):
-    """gate.json fitted on push and reach labels, and one artifact without each (short N wins where v_max > 0.5)."""
+    """gate.json fitted on push and reach labels, and one artifact without each (test_gate_fit's labelling run)."""
+    from bench.test_gate_fit import _labelling_run
+
     run_dir, out = tmp_path_factory.mktemp("label"), tmp_path_factory.mktemp("gates")
-    rng = np.random.default_rng(0)
-    units = []
-    for task in LABELLED:
-        key = UnitKey(task, "clean", "oracle-label")
-        seeds = [500_000 + i for i in range(8)]
-        records = []
-        for s in seeds:
-            trace = []
-            for c in range(6):
-                f = rng.normal(size=len(FEATURE_NAMES))
-                f[COL["v_max"]] = rng.random()
-                short = f[COL["v_max"]] > 0.5
-                trace.append({"step": 8 * c, "n_exec": 1 if short else 16, "features": f.tolist(),
-                              "lookahead_success_step": [3, None, None, None, None] if short else [None] * 4 + [5],
-                              "lookahead_reward": [0.0] * 5})
-            records.append({"seed": s, "strategy": {"kind": "oracle-label", "candidates": [1, 2, 4, 8, 16],
-                                                    "features": list(FEATURE_NAMES)},
-                            "trace": trace, "fingerprint": {"task": task}})
-        append_jsonl(episodes_path(run_dir, key), records)
-        units.append(PlannedUnit(key, tuple(seeds)))
-    write_plan(run_dir, kind="eval", preset="oracle-label", config={}, versions={}, units=units)
-    paths = write_gates(run_dir, out, leave_one_task_out=True)
+    paths = write_gates(_labelling_run(run_dir, tasks=LABELLED, episodes=8), out, leave_one_task_out=True)
     models = {p.name: GateModel.load(p) for p in paths}
     return out, models
 
