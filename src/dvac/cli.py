@@ -199,6 +199,9 @@ class Bench:
     gates: _gates_arg() = ()
     latency_steps: _arg(int | None, metavar="INT", hint="(default: the preset's, 0)") = None
     """Simulated inference delay d in control steps, for every method."""
+    train_seeds: _arg(tuple[int, ...] | None, metavar="SEED [SEED ...]", hint="(default: the preset's)") = None
+    """Training seeds: each trains its own policy per case and is evaluated on the same layouts (a second seed
+    added to a finished run reuses the first seed's checkpoints and episodes)."""
     redo: bool = False
     """Redo every finished stage (datasets, checkpoints and recorded episodes) instead of reusing it."""
     progress: bool = True
@@ -332,7 +335,8 @@ def _bench(cmd: Bench) -> None:
         train = {**preset.train, "steps": steps, "warmup_steps": min(warmup, steps)}
     preset = preset.with_overrides(episodes=cmd.episodes, latency_steps=cmd.latency_steps, demos_per_task=cmd.demos,
                                    methods=None if cmd.methods is None else tuple(cmd.methods), train=train,
-                                   gate_dirs=tuple(str(d) for d in cmd.gates) or None)
+                                   gate_dirs=tuple(str(d) for d in cmd.gates) or None,
+                                   train_seeds=None if cmd.train_seeds is None else tuple(cmd.train_seeds))
     run_dir = cmd.run_dir or Path("runs") / preset.name
     summary = run_bench(preset, run_dir, workers=cmd.workers, redo=cmd.redo, progress=cmd.progress,
                         runner_factory=lambda n: make_runner(n, cmd.runner, ray_address=cmd.ray_address))

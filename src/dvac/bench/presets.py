@@ -142,8 +142,12 @@ class BenchPreset:
         if isinstance(self.gate_dirs, str) or not all(isinstance(d, str) and d for d in self.gate_dirs):
             raise ValueError(f"gate_dirs must be a tuple of directory paths, got gate_dirs={self.gate_dirs!r}")
         object.__setattr__(self, "gate_dirs", tuple(self.gate_dirs))
-        if not self.train_seeds:
-            raise ValueError("train_seeds must name at least one seed")
+        if not isinstance(self.train_seeds, tuple) or not self.train_seeds:
+            raise ValueError(f"train_seeds must be a non-empty tuple of seeds, got train_seeds={self.train_seeds!r}")
+        for seed in self.train_seeds:
+            require_int("train_seeds", seed, low=0)
+        if len(set(self.train_seeds)) != len(self.train_seeds):
+            raise ValueError(f"train_seeds must be distinct, got train_seeds={list(self.train_seeds)}")
 
     def _check_demo_modes(self) -> None:
         from .envs.config import resolve_task
