@@ -1,4 +1,5 @@
-"""Process plumbing shared by the runners: thread counts of workers, and a watchdog for a Ray instance.
+"""Process plumbing shared by the runners: how worker processes start and die, their thread counts, and a
+watchdog for a Ray instance.
 
 The lowest of the runner modules: it imports only the standard library (torch lazily), so that both
 :mod:`dvac.bench.runner` and :mod:`dvac.bench.ray_runner` use it without importing each other, and so
@@ -12,13 +13,84 @@ import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
-__all__ = ["set_worker_threads", "InstanceWatchdog", "marked_processes"]
+__all__ = ["set_worker_threads", "InstanceWatchdog", "marked_processes", "worker_context", "die_with_parent",
+           "WORKER_PRELOAD", "PARENT_POLL_S"]
+
+WORKER_PRELOAD = ("numpy", "torch", "mujoco", "metaworld", "dvac.bench.evaluate", "dvac.bench.envs.metaworld_env")
+"""Modules the fork server imports once, so that each worker forked from it starts with them loaded (a spawned
+worker spent ~4 s of CPU importing them, every time)."""
+
+PARENT_POLL_S = 1.0
+"""How often a worker checks that the process that started it is alive (besides the kernel's death signal)."""
+
+
+def worker_context() -> Any:
+    """The multiprocessing context of the benchmark's worker processes.
+
+    Where the platform has it, a fork server with :data:`WORKER_PRELOAD` imported: each worker is a fork of
+    that clean, single-threaded server process (no run state, no thread pool: what a spawned worker starts
+    from, minus the imports), so a pool starts in a fraction of a second instead of ~4 CPU seconds per
+    worker. Elsewhere: spawn. The server is started with the driver's environment and ``sys.path`` on the
+    first pool and serves the driver's later pools; it exits when the driver does (and with it, through
+    :func:`die_with_parent`, every worker).
+    """
+    import multiprocessing
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return multiprocessing.get_context("spawn")
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(list(WORKER_PRELOAD))
+    return context
+
+
+def die_with_parent(driver_pid: int) -> None:
+    """Make this worker process exit when the process that started it dies, however it dies.
+
+    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, so the kernel kills the worker the moment its parent exits
+    (``kill -9`` included): the driver itself, or the fork server (:func:`worker_context`), which exits when
+    the driver does. Everywhere: a daemon thread that exits the worker, within :data:`PARENT_POLL_S`, once its
+    parent has changed (it was re-parented) or ``driver_pid`` is gone. Either way a worker never goes on
+    writing into a run directory whose lock its dead driver no longer holds.
+    """
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
+        except (OSError, AttributeError):  # pragma: no cover - no prctl: the watcher below remains
+            pass
+    starter = os.getppid()
+
+    def orphaned() -> bool:
+        if os.getppid() != starter:
+            return True
+        try:
+            os.kill(driver_pid, 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:  # alive, another user's (a reused pid): the parent check above decides
+            return False
+        return False
+
+    if orphaned():  # the driver died before the death signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(PARENT_POLL_S)
+            if orphaned():
+                os._exit(1)
+
+    threading.Thread(target=watch, name="dvac-parent-watch", daemon=True).start()
 
 
 def set_worker_threads(threads: int) -> None:

@@ -15,10 +15,7 @@ runner never imports this module (what both need, :mod:`dvac.bench.processes`, s
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-import sys
-import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -28,7 +25,7 @@ from typing import Any, Protocol, TypeVar
 
 from dvac._validate import require_int
 
-from .processes import set_worker_threads
+from .processes import die_with_parent, set_worker_threads, worker_context
 
 __all__ = ["Runner", "SerialRunner", "LocalProcessRunner", "Job", "JobGraph", "simulate", "RUNNERS", "make_runner"]
 
@@ -208,53 +205,21 @@ class SerialRunner:
         graph.raise_failures()
 
 
-PARENT_POLL_S = 1.0
-"""How often a worker checks that its parent is alive (the fallback where PR_SET_PDEATHSIG is missing)."""
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """Make this worker process exit when the process that started it dies, however it dies.
-
-    Linux: ``prctl(PR_SET_PDEATHSIG, SIGKILL)``, so the kernel kills the worker the moment its parent
-    exits (``kill -9`` included). Everywhere: a daemon thread that exits the worker once it has been
-    re-parented (its parent pid changed), within :data:`PARENT_POLL_S`. Either way a worker never goes
-    on writing into a run directory whose lock its dead parent no longer holds.
-    """
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-            import signal
-
-            libc = ctypes.CDLL(None, use_errno=True)
-            libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)  # 1 = PR_SET_PDEATHSIG
-        except (OSError, AttributeError):  # pragma: no cover - no prctl: the watcher below remains
-            pass
-    if os.getppid() != parent_pid:  # the parent died before the death signal was armed
-        os._exit(1)
-
-    def watch() -> None:
-        while True:
-            time.sleep(PARENT_POLL_S)
-            if os.getppid() != parent_pid:
-                os._exit(1)
-
-    threading.Thread(target=watch, name="dvac-parent-watch", daemon=True).start()
-
-
 def _init_worker(threads: int, parent_pid: int | None = None) -> None:
     if parent_pid is not None:
-        _die_with_parent(parent_pid)
+        die_with_parent(parent_pid)
     set_worker_threads(threads)
 
 
 class LocalProcessRunner:
-    """Runs units in a pool of local worker processes (spawned, so no state leaks between runs).
+    """Runs units in a pool of local worker processes (forked from a clean fork server, or spawned, so no state
+    leaks between runs; :func:`~dvac.bench.processes.worker_context`).
 
     A unit that raises fails alone: the other units run, then the error is raised. A worker that dies (a
     crashed simulator, kill -9) breaks the pool: the units running then fail, no other starts, and the
     error is raised once they have ended; since results are appended episode by episode, re-running
     resumes.
-    Workers die with this process (see :func:`_die_with_parent`), and an exception here (Ctrl-C, a
+    Workers die with this process (see :func:`~dvac.bench.processes.die_with_parent`), and an exception here (Ctrl-C, a
     SIGTERM turned into one) kills them before it propagates. An OSError of a unit (disk full, permission
     denied) is raised as it is, so that the caller can report the file and the reason.
     """
@@ -285,7 +250,7 @@ class LocalProcessRunner:
         if size == 0:
             return
         pool = ProcessPoolExecutor(
-            max_workers=size, mp_context=multiprocessing.get_context("spawn"),
+            max_workers=size, mp_context=worker_context(),
             initializer=_init_worker, initargs=(self.threads_per_worker, os.getpid()),
         )
         try:

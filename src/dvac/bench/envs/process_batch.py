@@ -1,6 +1,7 @@
 """Environment slots stepped in worker processes: :class:`ProcessEnvBatch`, the interface of SeededEnvBatch.
 
-W worker processes (spawned, so no simulator state is forked) each own every W-th slot and hold a
+W worker processes (from the clean fork server of :func:`dvac.bench.processes.worker_context`, or spawned: no
+simulator state is inherited) each own every W-th slot and hold a
 :class:`~dvac.bench.envs.SeededEnvBatch` of their own; ``step(actions, slots)`` sends every worker its
 rows at once and then gathers the results, so the workers simulate in parallel while the caller waits.
 The caller keeps the policy (one batched call for all slots), so the evaluation loop
@@ -17,9 +18,7 @@ when the parent dies (``PR_SET_PDEATHSIG``). An error inside a worker is raised 
 
 from __future__ import annotations
 
-import multiprocessing
 import os
-import signal
 import traceback
 from collections.abc import Sequence
 from typing import Any
@@ -29,28 +28,15 @@ import numpy as np
 from dvac._validate import require_int
 from dvac.bench.envs.batch import BatchStep, SeededEnvBatch, SlotState
 from dvac.bench.envs.config import OBSERVATION_DIM, EnvConfig
+from dvac.bench.processes import die_with_parent, worker_context
 
 __all__ = ["ProcessEnvBatch", "make_env_batch"]
-
-
-def _die_with_parent() -> None:
-    """Linux: have the kernel SIGKILL this process when its parent dies (a no-op elsewhere)."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        pr_set_pdeathsig = 1
-        libc.prctl(pr_set_pdeathsig, signal.SIGKILL)
-    except (OSError, AttributeError):  # pragma: no cover - not Linux
-        pass
 
 
 def _worker(conn: Any, config: EnvConfig, num_slots: int, parent_pid: int) -> None:
     """A worker's loop: ``num_slots`` local slots, one request at a time, until told to close or orphaned."""
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    _die_with_parent()
-    if os.getppid() != parent_pid:  # the parent died before the death signal was armed
-        return
+    die_with_parent(parent_pid)
     try:
         envs = SeededEnvBatch(config, num_slots)
     except Exception:  # noqa: BLE001 - reported to the parent, which raises it
@@ -111,7 +97,7 @@ class ProcessEnvBatch(SlotState):
         self._conns: list[Any] = []
         self._procs: list[Any] = []
         self._closed = False
-        context = multiprocessing.get_context("spawn")
+        context = worker_context()
         try:
             for w in range(workers):
                 parent, child = context.Pipe()
