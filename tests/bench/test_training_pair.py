@@ -43,7 +43,12 @@ def pair(tmp_path_factory):
     root = tmp_path_factory.mktemp("pair")
     multimodal, control = _run(root / "k2", 0, 2), _run(root / "k1", 1, 1)
     seeds = sorted({int(e.seed) for e in multimodal.all_episodes})
-    return multimodal, control, {task: _templates(seeds) for task in TASKS}
+    templates = {task: _templates(seeds) for task in TASKS}
+    # The summary of a multimodal run rolls out every mode of the expert on each layout (about 7 s of CPU for
+    # push-v3's 24) unless the run caches templates: push-v3's are the hand-made ones, so the rollout and its
+    # cache are still exercised once, on reach-v3. No assertion here reads the summary's choice window.
+    store_templates(multimodal.run_dir, "push-v3", list(templates["push-v3"].values()), 2, MAX_STEPS)
+    return multimodal, control, templates
 
 
 def test_each_side_is_its_own_runs_summary_and_the_difference_is_theirs(pair):
