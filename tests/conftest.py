@@ -9,7 +9,11 @@ worker idles.
 
 from __future__ import annotations
 
+import fcntl
 import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -66,6 +70,43 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         return -FILE_COST_S.get(path, DEFAULT_FILE_COST_S), first_seen[path]
 
     items.sort(key=key)  # stable: the tests of a file stay in their order
+
+
+def built_once(tmp_path_factory: pytest.TempPathFactory, name: str, build: Callable[[Path], None]) -> Path:
+    """``build(path)`` run once per pytest run, however many xdist workers ask; returns the path.
+
+    Under xdist each worker has its own session, so a session fixture alone would build it once per worker:
+    the first worker to ask builds it in the run's shared temporary directory under a file lock, the others
+    wait for it and read the result. Only for results that the tests read and never change.
+    """
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # the run's directory, shared by its workers (each has its own below it)
+    path, done = root / name, root / f"{name}.done"
+    with open(root / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            if path.exists():  # a build that failed part-way in another worker
+                shutil.rmtree(path)
+            build(path)
+            done.touch()
+    return path
+
+
+@pytest.fixture(scope="session")
+def reduced_smoke_bench(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A finished ``dvac bench --preset smoke`` run on reduced budgets (1 episode, 2 demonstrations, 15 training
+    steps, fixed-4 only, in this process), built once for the files that read it (CLI budgets, labelling)."""
+    pytest.importorskip("metaworld")
+    pytest.importorskip("torch")
+
+    def build(run_dir: Path) -> None:
+        from dvac.cli import main
+
+        assert main(["bench", "--preset", "smoke", "--run-dir", str(run_dir), "--no-progress", "--episodes", "1",
+                     "--demos", "2", "--train-steps", "15", "--workers", "1", "--methods", "fixed-4"]) == 0
+
+    return built_once(tmp_path_factory, "reduced-smoke-bench", build)
 
 
 @pytest.fixture

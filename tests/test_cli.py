@@ -296,11 +296,10 @@ def test_stale_bench_episodes_are_refused_and_redo_redoes_them(smoke_run, capsys
 
 
 @pytest.mark.slow
-def test_bench_reduced_budgets_are_recorded(tmp_path):
-    # A reduced run of a preset's structure: --demos and --train-steps reach the recipe recorded in run.json.
-    run_dir = tmp_path / "run"
-    assert main(["bench", "--preset", "smoke", "--run-dir", str(run_dir), "--no-progress", "--episodes", "1",
-                 "--demos", "2", "--train-steps", "15", "--methods", "fixed-4"]) == 0
+def test_bench_reduced_budgets_are_recorded(reduced_smoke_bench):
+    # A reduced run of a preset's structure (`bench --preset smoke --episodes 1 --demos 2 --train-steps 15
+    # --methods fixed-4`, tests/conftest.py): --demos and --train-steps reach the recipe recorded in run.json.
+    run_dir = reduced_smoke_bench
     config = json.loads((run_dir / "run.json").read_text())["config"]
     assert config["demos_per_task"] == 2 and config["train"]["steps"] == 15 and config["episodes"] == 1
     assert config["train"]["batch_size"] == 32  # the preset's other training overrides are kept

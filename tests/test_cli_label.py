@@ -20,11 +20,9 @@ METHOD = "oracle-label-h16-c8"
 
 
 @pytest.fixture(scope="module")
-def bench_run(tmp_path_factory):
-    run_dir = tmp_path_factory.mktemp("bench") / "run"
-    assert main(["bench", "--preset", "smoke", "--run-dir", str(run_dir), "--no-progress", "--episodes", "1",
-                 "--demos", "2", "--train-steps", "15", "--workers", "1", "--methods", "fixed-4"]) == 0
-    return run_dir
+def bench_run(reduced_smoke_bench):
+    """The reduced smoke bench run (tests/conftest.py; test_cli.py reads it too): labelling only reads it."""
+    return reduced_smoke_bench
 
 
 def _units(run_dir):
