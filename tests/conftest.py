@@ -25,33 +25,47 @@ for _variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_variable, "1")
 
 FILE_COST_S: dict[str, float] = {
-    "tests/bench/test_envs_metaworld_env.py": 140.0,
-    "tests/bench/test_ray_runner.py": 120.0,
-    "tests/test_cli.py": 70.0,
-    "tests/test_cli_gates.py": 60.0,
-    "tests/bench/test_resume.py": 40.0,
-    "tests/bench/test_report.py": 40.0,
-    "tests/bench/test_processes.py": 30.0,
-    "tests/bench/test_runner_graph.py": 30.0,
-    "tests/bench/test_reproducibility.py": 25.0,
-    "tests/bench/test_data.py": 20.0,
-    "tests/bench/test_process_batch.py": 15.0,
-    "tests/test_packaging.py": 15.0,
-    "tests/bench/test_hindsight.py": 12.0,
-    "tests/bench/test_envs_batch.py": 10.0,
-    "tests/bench/test_reaction.py": 10.0,
-    "tests/bench/test_provenance.py": 8.0,
-    "tests/bench/test_frontier.py": 6.0,
-    "tests/bench/test_peers.py": 6.0,
-    "tests/bench/test_envs_perturbations.py": 5.0,
-    "tests/bench/test_calibrate.py": 4.0,
-    "tests/test_cli_label.py": 40.0,
-    "tests/bench/test_training_pair.py": 25.0,
+    "tests/bench/test_ray_runner.py": 160.0,
+    "tests/bench/test_envs_metaworld_env.py": 105.0,
+    "tests/bench/test_report.py": 85.0,
+    "tests/test_cli.py": 75.0,
+    "tests/bench/test_processes.py": 70.0,
+    "tests/bench/test_resume.py": 60.0,
+    "tests/bench/test_runner_graph.py": 45.0,
+    "tests/test_cli_gates.py": 40.0,
+    "tests/bench/test_peers.py": 40.0,
+    "tests/bench/test_data.py": 40.0,
+    "tests/bench/test_calibrate.py": 35.0,
+    "tests/bench/test_reproducibility.py": 35.0,
+    "tests/bench/test_training_pair.py": 32.0,
+    "tests/test_cli_label.py": 30.0,
+    "tests/test_packaging.py": 28.0,
+    "tests/bench/test_hindsight.py": 27.0,
+    "tests/test_cli_errors.py": 22.0,
+    "tests/bench/test_process_batch.py": 21.0,
+    "tests/bench/test_provenance.py": 20.0,
+    "tests/bench/test_envs_batch.py": 18.0,
+    "tests/bench/test_envs_perturbations.py": 17.0,
+    "tests/bench/test_frontier.py": 17.0,
+    "tests/bench/test_train.py": 13.0,
+    "tests/test_registry_cli.py": 12.0,
+    "tests/bench/test_phases.py": 9.0,
+    "tests/bench/test_errors.py": 8.0,
+    "tests/integrations/test_lerobot.py": 7.0,
+    "tests/test_sampler.py": 7.0,
+    "tests/bench/test_reaction.py": 6.0,
+    "tests/bench/test_evaluate.py": 6.0,
+    "tests/test_layers.py": 6.0,
+    "tests/bench/test_modes.py": 5.0,
+    "tests/integrations/test_docs.py": 5.0,
 }
-"""Rough seconds of pytest per test file (quiet, one core), for the order in which xdist hands files out.
+"""Seconds of pytest per test file, for the order in which xdist hands files out: each file's own total in a
+3-worker run of the whole suite beside two busy background processes, halved (about a quiet run's).
 
-Only the order depends on it, never which tests run or what they assert; a file not listed counts as
-``DEFAULT_FILE_COST_S``, so a new slow file only starts later than it could.
+The Ray file leads although it uses the least CPU of the long files: most of it waits on Ray (start-up,
+kills), which the other workers fill. Only the order depends on these figures, never which tests run or what
+they assert; a file not listed counts as ``DEFAULT_FILE_COST_S``, so a new slow file only starts later than
+it could.
 """
 
 DEFAULT_FILE_COST_S = 1.0
