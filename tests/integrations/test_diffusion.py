@@ -2,15 +2,13 @@
 
 from __future__ import annotations
 
+import importlib.util
 import warnings
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
-pytest.importorskip("diffusers", reason="diffusers is not installed (pip install diffusers==0.42.1)")
-
-from diffusers import DDIMScheduler, DDPMScheduler  # noqa: E402
 
 import dvac  # noqa: E402
 from dvac.integrations import (  # noqa: E402
@@ -22,9 +20,21 @@ from dvac.integrations import (  # noqa: E402
 from dvac.integrations.lerobot import LeRobotDiffusionCapture  # noqa: E402
 from integrations._replicas import STATE_DIM, TinyDiffusionConfig, TinyDiffusionPolicy, TinyEpsilon  # noqa: E402
 
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("diffusers") is None,
+                                reason="diffusers is not installed (pip install diffusers==0.42.1)")
 
-def ddim(**kwargs) -> DDIMScheduler:
-    return DDIMScheduler(num_train_timesteps=50, beta_schedule="squaredcos_cap_v2", clip_sample=False, **kwargs)
+
+def scheduler_class(name: str):
+    """A diffusers scheduler class, imported when a test uses it: every xdist worker collects this file, and
+    importing diffusers costs about 2.7 s of CPU."""
+    import diffusers
+
+    return getattr(diffusers, name)
+
+
+def ddim(**kwargs):
+    return scheduler_class("DDIMScheduler")(num_train_timesteps=50, beta_schedule="squaredcos_cap_v2",
+                                            clip_sample=False, **kwargs)
 
 
 def point_mass_epsilon(scheduler, target: torch.Tensor):
@@ -53,8 +63,9 @@ def test_point_mass_ddim_estimates_are_the_target_and_variance_vanishes():
     assert result.nfe == 10 and result.times.tolist() == [15.0, 10.0, 5.0, 0.0]
 
 
-@pytest.mark.parametrize("scheduler_cls", [DDIMScheduler, DDPMScheduler])
-def test_last_x0_hat_is_the_returned_sample_and_capture_matches_the_loop(scheduler_cls):
+@pytest.mark.parametrize("scheduler_name", ["DDIMScheduler", "DDPMScheduler"])
+def test_last_x0_hat_is_the_returned_sample_and_capture_matches_the_loop(scheduler_name):
+    scheduler_cls = scheduler_class(scheduler_name)
     scheduler = scheduler_cls(num_train_timesteps=50, beta_schedule="squaredcos_cap_v2", clip_sample=True)
     cond = torch.randn(3, STATE_DIM, generator=torch.Generator().manual_seed(1))
     eps = tiny_epsilon_fn(cond)

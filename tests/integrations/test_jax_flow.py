@@ -5,11 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-jax = pytest.importorskip("jax", reason="jax is not installed (pip install jax==0.10.2 for the CPU build)")
-jnp = jax.numpy
+import dvac
+from dvac.integrations import jax_sample_with_estimates
 
-import dvac  # noqa: E402
-from dvac.integrations import jax_sample_with_estimates  # noqa: E402
+
+@pytest.fixture(scope="module")
+def jax():
+    """jax, imported when this file's tests run, not when it is collected (about 2 s of CPU in every xdist
+    worker, which collects every file; skipped with the reason when it is not installed)."""
+    return pytest.importorskip("jax", reason="jax is not installed (pip install jax==0.10.2 for the CPU build)")
 
 
 def wiggly(target, xp):
@@ -23,7 +27,8 @@ def wiggly(target, xp):
 
 
 @pytest.mark.parametrize("convention", ["noise_at_1", "noise_at_0"])
-def test_scan_loop_matches_the_core_sampler(convention):
+def test_scan_loop_matches_the_core_sampler(jax, convention):
+    jnp = jax.numpy
     rng = np.random.default_rng(0)
     noise = rng.normal(size=(2, 5, 3)).astype(np.float32)
     target = rng.normal(size=(2, 5, 3)).astype(np.float32)
@@ -48,7 +53,8 @@ def test_scan_loop_matches_the_core_sampler(convention):
     assert float(np.asarray(variance).max()) > 1e-4
 
 
-def test_tail_equal_to_steps_and_bad_arguments():
+def test_tail_equal_to_steps_and_bad_arguments(jax):
+    jnp = jax.numpy
     noise = jnp.ones((1, 4, 2))
     actions, estimates, variance = jax_sample_with_estimates(lambda x, t: x, noise, 3, 3)
     assert estimates.shape == (1, 3, 4, 2) and variance.shape == (1, 4)
