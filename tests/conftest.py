@@ -62,6 +62,7 @@ FILE_COST_S: dict[str, float] = {
     "tests/bench/test_gate_loto.py": 6.0,
     "tests/test_cli_train_seeds.py": 3.0,
     "tests/bench/test_worker_context.py": 3.0,
+    "tests/bench/test_phase_contacts.py": 5.0,
 }
 """Seconds of pytest per test file, for the order in which xdist hands files out: each file's own total in a
 3-worker run of the whole suite beside two busy background processes, halved (about a quiet run's).

@@ -136,6 +136,10 @@ class PhaseLabeler:
         self.opening_change_threshold = float(opening_change_threshold)
         self.near_object_distance = float(near_object_distance)
         self.geom_role, self.geom_free_owner = classify_geoms(model)
+        # The same tables as Python lists: a step has a handful of contacts, which plain indexing reads
+        # faster than NumPy's per-call set-up (the rules run after every physics substep).
+        self._roles = self.geom_role.tolist()
+        self._owners = self.geom_free_owner.tolist()
         self._finger_body_ids = tuple(_body_id(model, name) for name in FINGER_BODIES)
         self._pad_body_ids = tuple(_body_id(model, name) for name in PAD_BODIES)
         self._previous_opening: float | None = None
@@ -210,27 +214,30 @@ class PhaseLabeler:
         )
 
     def _contact_rules(self, data) -> tuple[bool, bool]:
-        """(rule 1, rule 2) for the contacts currently in ``data``."""
-        pairs = _contact_pairs(data)
-        if pairs.shape[0] == 0:
+        """(rule 1, rule 2) for the contacts currently in ``data``.
+
+        Rule 1: some contact joins a gripper geom to a constrained object's geom. Rule 2: some contact joins
+        a gripper geom to a free object's geom, and that object also touches a geom that is not the gripper's.
+        """
+        ncon = data.ncon
+        if ncon == 0:
             return False, False
-        roles = self.geom_role[pairs]  # (ncon, 2)
-        gripper = roles == ROLE_GRIPPER
-        with_gripper = gripper[:, 0] ^ gripper[:, 1]
-        if not with_gripper.any():
+        roles, owners = self._roles, self._owners
+        pairs = data.contact.geom[:ncon].tolist()
+        partners = []  # the non-gripper geom of every contact between a gripper geom and another one
+        for a, b in pairs:
+            gripper_a, gripper_b = roles[a] == ROLE_GRIPPER, roles[b] == ROLE_GRIPPER
+            if gripper_a != gripper_b:
+                partners.append(b if gripper_a else a)
+        if not partners:
             return False, False
-        # The non-gripper geom of every gripper contact.
-        partners = np.where(gripper[:, 0], pairs[:, 1], pairs[:, 0])[with_gripper]
-        partner_roles = self.geom_role[partners]
-        touching_constrained = bool(np.any(partner_roles == ROLE_CONSTRAINED_OBJECT))
-        held_objects = np.unique(self.geom_free_owner[partners[partner_roles == ROLE_FREE_OBJECT]])
-        owners = self.geom_free_owner[pairs]  # (ncon, 2)
+        touching_constrained = any(roles[p] == ROLE_CONSTRAINED_OBJECT for p in partners)
+        held_objects = {owners[p] for p in partners if roles[p] == ROLE_FREE_OBJECT}
         for owner in held_objects:
-            in_object = owners == owner
-            crossing = in_object[:, 0] ^ in_object[:, 1]
-            outside = np.where(in_object[:, 0], pairs[:, 1], pairs[:, 0])[crossing]
-            if np.any(self.geom_role[outside] != ROLE_GRIPPER):
-                return touching_constrained, True
+            for a, b in pairs:
+                in_a, in_b = owners[a] == owner, owners[b] == owner
+                if in_a != in_b and roles[b if in_a else a] != ROLE_GRIPPER:
+                    return touching_constrained, True
         return touching_constrained, False
 
 
