@@ -79,6 +79,12 @@ def test_one_method_name_each_case_its_own_artifact(gates, tmp_path):
         load_carried_gate(method, {**models["gate.json"].to_document(), "intercept": 123.0})
     with pytest.raises(ValueError, match="give the unit's task"):
         gate_document(method)
+    without_push = models["gate-without-push-v3.json"].to_document()
+    with pytest.raises(ValueError, match="give the unit's task"):
+        load_carried_gate(method, without_push)
+    with pytest.raises(ValueError, match="on task 'reach-v3' carries .* fitted with that task"):
+        load_carried_gate(method, without_push, task="reach-v3")
+    assert load_carried_gate(method, without_push, task="push-v3").sha256 == expect["push-v3"].sha256
     with pytest.raises(ValueError, match="resolve it for the unit's task"):
         parse_method(method).strategy(16)
     # the run keeps every carried artifact and the all-task one its name resolves through

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from dvac._validate import require_float, require_int
-from dvac.execution.oracle import CRITERIA, expected_scores
+from dvac.execution.oracle import CRITERIA, expected_scores, outcome_keys
 from dvac.records import canonical_json, read_jsonl
 from dvac.rundir import episodes_path
 
@@ -220,8 +220,7 @@ def load_decisions(run_dir: str | os.PathLike[str]) -> Decisions:
                 raise ValueError(f"{where}: labelled by criterion={strategy.get('criterion', 'final')!r}, the run's "
                                  f"first oracle-label unit by criterion={criterion!r}: one table holds one kind of label")
             fingerprints.append(record.get("fingerprint"))
-            prefix = "lookahead" if replicates is None else "replicate"
-            outcomes = (f"{prefix}_success_step", f"{prefix}_mean_reward" if criterion == "mean" else f"{prefix}_reward")
+            outcomes = outcome_keys(replicates, criterion)
             for entry in record["trace"]:
                 if "features" not in entry or outcomes[1] not in entry:
                     raise ValueError(f"{where}: trace entry at step {entry.get('step')} lacks features or outcomes "

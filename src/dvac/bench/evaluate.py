@@ -128,12 +128,14 @@ class WorkUnit:
         """The unit's parsed method, the artifact it carries (a gate's) loaded into this process first, and the
         labelling oracle's family registered here when the unit is a labelling one. A leave-one-task-out gate
         (``gate-<sha8>-loto-c<C>``) runs the artifact the unit carries, which must be the one of that fit that
-        never saw the unit's task (ValueError otherwise)."""
+        never saw the unit's task (:func:`~dvac.execution.gate_store.load_carried_gate` refuses any other)."""
         carried = None
         if self.gate is not None:
             from dvac.execution.gate_store import load_carried_gate
 
-            carried = load_carried_gate(self.method, self.gate)
+            from .envs.config import resolve_task
+
+            carried = load_carried_gate(self.method, self.gate, task=resolve_task(self.task))
         from dvac.execution.labelling import is_labelling_method, register_labelling
 
         if is_labelling_method(self.method):
@@ -142,14 +144,6 @@ class WorkUnit:
         if getattr(spec.config, "loto", False):
             if carried is None:
                 raise ValueError(f"a unit of {self.method!r} must carry the artifact it runs (WorkUnit.gate)")
-            from .envs.config import resolve_task
-
-            task = resolve_task(self.task)
-            left_out = carried.provenance.get("left_out_task")
-            seen = list(carried.provenance.get("tasks") or [])
-            if left_out != task if left_out is not None else task in seen:
-                raise ValueError(f"a unit of {self.method!r} on task {task!r} carries gate artifact "
-                                 f"{carried.sha256[:8]}, fitted with that task (left out: {left_out!r}; tasks {seen})")
             spec = dataclasses.replace(spec, config=dataclasses.replace(spec.config, artifact=carried.sha256[:8]))
         return spec
 

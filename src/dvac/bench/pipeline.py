@@ -238,7 +238,7 @@ def train_and_evaluate(
     units = evaluation_units(preset, run_dir, checkpoints)
     if redo:
         prepare_units(units, redo=True)
-    store_gates(run_dir, stored_documents((u.method, u.gate) for u in units))
+    _store_unit_gates(run_dir, units)
     write_run_manifest(run_dir, "bench", preset, units)
     graph = job_graph(jobs, units)
     _log(
@@ -358,6 +358,12 @@ def prepare_units(units: Sequence[WorkUnit], *, redo: bool = False) -> None:
             check_recorded(unit.path, read_jsonl(unit.path), unit_fingerprint(unit))
 
 
+def _store_unit_gates(run_dir: str | os.PathLike, units: Sequence[WorkUnit]) -> None:
+    """Keep in ``RUN_DIR/gates`` every gate artifact the units carry, and those their names resolve through
+    (:func:`~dvac.execution.gate_store.stored_documents`): a resume needs no ``--gates``."""
+    store_gates(run_dir, stored_documents((u.method, u.gate) for u in units))
+
+
 def evaluate_units(units: list[WorkUnit], runner: Runner, *, progress: bool = True) -> None:
     """Run every unit on ``runner``, the dearest first (:func:`schedule`); each unit's episodes are its own,
     whatever the order."""
@@ -469,7 +475,7 @@ def _run_bench(preset: BenchPreset, run_dir: Path, *, n_workers: int, runner: Ru
             stage_s["train"], mark = time.time() - mark, time.time()
             units = evaluation_units(preset, run_dir, checkpoints)
             prepare_units(units, redo=redo)
-            store_gates(run_dir, stored_documents((u.method, u.gate) for u in units))
+            _store_unit_gates(run_dir, units)
             write_run_manifest(run_dir, "bench", preset, units)
             _log(
                 f"evaluating {len(units)} units ({sum(len(u.seeds) for u in units)} episodes) with {n_workers} "
@@ -614,7 +620,7 @@ def run_eval(
     with lock_run_dir(run_dir):
         check_kind(run_dir, "eval", way_out=_WAY_OUT)
         prepare_units(units, redo=redo)
-        store_gates(run_dir, stored_documents((u.method, u.gate) for u in units))
+        _store_unit_gates(run_dir, units)
         write_run_manifest(run_dir, "eval", preset, units)
         evaluate_units(units, runner, progress=progress)
         write_run_manifest(run_dir, "eval", preset, units, wall_time_s=time.time() - started)

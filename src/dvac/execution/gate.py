@@ -51,7 +51,7 @@ from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker, previous_rem
 from .naming import NUMBER, format_number
 
 __all__ = ["GATE_FORMAT", "GATE_NAME", "GATES", "GateModel", "GateConfig", "GateExecutor", "GateFamily", "gate_family",
-           "register_gate", "artifact_sha256", "held_out_artifact", "ALL_TASKS_KEY"]
+           "register_gate", "artifact_sha256", "held_out_artifact", "holds_out", "ALL_TASKS_KEY"]
 
 GATE_FORMAT = "dvac-gate/1"
 """The artifact's ``format`` field (the loader refuses any other)."""
@@ -238,6 +238,13 @@ class GateConfig:
         return self.artifact
 
 
+def holds_out(model: GateModel, task: str) -> bool:
+    """Whether ``model`` is the artifact a ``-loto`` gate runs on ``task`` within its fit: the one fitted without
+    ``task``, or, where ``task`` was never labelled, the all-task artifact."""
+    left_out = model.provenance.get("left_out_task")
+    return left_out == task if left_out is not None else task not in list(model.provenance.get("tasks") or [])
+
+
 def held_out_artifact(all_tasks: GateModel, task: str, loaded: Iterable[GateModel]) -> GateModel:
     """The artifact of ``all_tasks``'s fit that never saw ``task``: ``all_tasks`` itself when ``task`` is not
     among its training tasks, else the one of ``loaded`` whose provenance names ``all_tasks``
@@ -249,10 +256,10 @@ def held_out_artifact(all_tasks: GateModel, task: str, loaded: Iterable[GateMode
     if all_tasks.provenance.get("left_out_task") is not None:
         raise ValueError(f"gate {all_tasks.sha256[:8]} leaves out task {all_tasks.provenance['left_out_task']!r}: "
                          "a -loto method names the artifact fitted on every task (dvac fit-gate's gate.json)")
-    if task not in list(all_tasks.provenance.get("tasks") or []):
+    if holds_out(all_tasks, task):
         return all_tasks
     for model in loaded:
-        if model.provenance.get(ALL_TASKS_KEY) == all_tasks.sha256 and model.provenance.get("left_out_task") == task:
+        if model.provenance.get(ALL_TASKS_KEY) == all_tasks.sha256 and holds_out(model, task):
             return model
     raise ValueError(f"no leave-one-task-out artifact of gate {all_tasks.sha256[:8]} leaves out task {task!r} "
                      f"(its tasks: {list(all_tasks.provenance.get('tasks') or [])}): fit with dvac fit-gate "

@@ -30,7 +30,15 @@ from typing import Any
 
 from ..records import atomic_write_json
 from ..rundir import GATES_DIR
-from .gate import ALL_TASKS_KEY, GATE_FORMAT, GATE_NAME, GateModel, gate_family, held_out_artifact
+from .gate import (
+    ALL_TASKS_KEY,
+    GATE_FORMAT,
+    GATE_NAME,
+    GateModel,
+    gate_family,
+    held_out_artifact,
+    holds_out,
+)
 
 __all__ = ["gate_sha8s", "find_gates", "resolve_gates", "store_gates", "gate_document", "load_carried_gate",
            "stored_documents"]
@@ -191,20 +199,30 @@ def stored_documents(carried: Iterable[tuple[str, Mapping[str, Any] | None]]) ->
     return out
 
 
-def load_carried_gate(method: str, document: Mapping[str, Any]) -> GateModel:
-    """Load the artifact ``document`` a unit of ``method`` carried (in a worker); returns it.
+def load_carried_gate(method: str, document: Mapping[str, Any], task: str | None = None) -> GateModel:
+    """Load the artifact ``document`` a unit of ``method`` on ``task`` carried (in a worker); returns it.
 
     Raises ValueError when ``method`` is no gate method or the document's SHA-256 does not start with its 8
-    hex digits (a unit carrying another artifact), or it differs from one loaded under the same digits.
+    hex digits (a unit carrying another artifact), or it differs from one loaded under the same digits. For a
+    -loto method the artifact must belong to sha8's fit and be the one it runs on ``task``
+    (:func:`~dvac.execution.gate.holds_out`), so ``task`` is required.
     """
     m = GATE_NAME.match(str(method).strip())
     if m is None:
         raise ValueError(f"a unit carries a gate artifact only for a gate-<sha8>-c<C> method, got method={method!r}")
     model = GateModel.from_document(document, where=f"the gate artifact carried by a unit of {method!r}")
+    loto = m.group(2) is not None
     named = model.sha256
-    if m.group(2) is not None and model.provenance.get("left_out_task") is not None:
+    if loto and model.provenance.get("left_out_task") is not None:
         named = str(model.provenance.get(ALL_TASKS_KEY, ""))  # a held-out artifact names its all-task one
     if not named.startswith(m.group(1)):
         raise ValueError(f"a unit of method {method!r} carries gate artifact sha256 {model.sha256}, which "
-                         + ("is no artifact of that fit" if m.group(2) else f"does not start with {m.group(1)}"))
+                         + ("is no artifact of that fit" if loto else f"does not start with {m.group(1)}"))
+    if loto:
+        if task is None:
+            raise ValueError(f"method {method!r} runs a different artifact on each task: give the unit's task")
+        if not holds_out(model, task):
+            raise ValueError(f"a unit of {method!r} on task {task!r} carries gate artifact {model.sha256[:8]}, "
+                             f"fitted with that task (left out: {model.provenance.get('left_out_task')!r}; tasks "
+                             f"{list(model.provenance.get('tasks') or [])})")
     return gate_family().add(model)

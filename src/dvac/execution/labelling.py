@@ -31,7 +31,13 @@ from .._array import to_numpy
 from .base import ChunkExecutor, ChunkOutput, ChunkPolicy, Plan
 from .context import ORACLE, BuildContext, Needs
 from .features import FEATURE_NAMES, FeatureConfig, FeatureTracker, previous_remainders
-from .oracle import HindsightConfig, HindsightFamily, HindsightOracle, build_with_simulator
+from .oracle import (
+    HindsightConfig,
+    HindsightFamily,
+    HindsightOracle,
+    build_with_simulator,
+    outcome_keys,
+)
 
 __all__ = ["LabellingOracle", "LabellingFamily", "previous_remainders", "labelling_registered", "register_labelling",
            "is_labelling_method"]
@@ -65,9 +71,7 @@ class LabellingOracle(HindsightOracle):
         signals["features"] = [row.tolist() for row in features]
         if self.observer is not None:
             realized = self.config.replicates is None
-            prefix = "lookahead" if realized else "replicate"
-            judged = "mean_reward" if self.config.criterion == "mean" else "reward"  # what the oracle judged by
-            steps, rewards = f"{prefix}_success_step", f"{prefix}_{judged}"
+            steps, rewards = outcome_keys(self.config.replicates, self.config.criterion)  # what it judged by
             for j, env in enumerate(env_ids):
                 seen = {"env_id": int(env), "episode": int(self.episode[env]), "step": int(self.steps[env]),
                         "candidates": list(self.config.candidates), "success_step": signals[steps][j],
@@ -85,8 +89,8 @@ class LabellingOracle(HindsightOracle):
 
 
 class LabellingFamily:
-    """``oracle-label[-h<horizon>][-c<continuation>][-e<replicates>][-k<first K seeds>]``: oracle-hindsight plus
-    features."""
+    """``oracle-label[-h<horizon>][-c<continuation>][-rmean][-e<replicates>][-k<first K seeds>]``: oracle-hindsight
+    plus features."""
 
     kind = "oracle-label"
     role = ORACLE

@@ -92,7 +92,7 @@ from .context import ORACLE, BuildContext, Needs
 from .naming import NUMBER, format_number
 
 __all__ = ["HindsightConfig", "HindsightFamily", "HindsightOracle", "ShadowConfig", "ShadowFamily", "ShadowOracle",
-           "best_candidate", "expected_candidate", "expected_scores"]
+           "best_candidate", "expected_candidate", "expected_scores", "outcome_keys", "CRITERIA"]
 
 
 @dataclass(frozen=True)
@@ -176,6 +176,14 @@ class ShadowFamily:
 HINDSIGHT_CANDIDATES = (1, 2, 4, 8, 16)
 CRITERIA = ("final", "mean")
 """The hindsight oracle's reward criteria (:attr:`HindsightConfig.criterion`)."""
+
+
+def outcome_keys(replicates: int | None, criterion: str = "final") -> tuple[str, str]:
+    """The trace keys of a hindsight oracle's outcomes: (success steps, the reward it judged by). Realized
+    (``replicates`` None): ``lookahead_*``; expected: ``replicate_*``, (R, candidates) each; the reward is the
+    last step's (``*_reward``) or, under ``criterion="mean"``, the look-ahead's mean (``*_mean_reward``)."""
+    prefix = "lookahead" if replicates is None else "replicate"
+    return f"{prefix}_success_step", f"{prefix}_mean_reward" if criterion == "mean" else f"{prefix}_reward"
 
 
 @dataclass(frozen=True)
@@ -452,10 +460,10 @@ class HindsightOracle(ChunkExecutor):
             self.nfe[env] += nfe
             self.queries[env] += queries
             self.samples[env] += queries
-        prefix = "lookahead" if replicates is None else "replicate"
-        signals = {f"{prefix}_success_step": success_steps, f"{prefix}_reward": rewards}
+        steps_key, final_key = outcome_keys(replicates)
+        signals = {steps_key: success_steps, final_key: rewards}
         if by_mean:  # recorded only where it is the criterion: the default's records stay as they were
-            signals[f"{prefix}_mean_reward"] = mean_rewards
+            signals[outcome_keys(replicates, "mean")[1]] = mean_rewards
         return Plan(n_exec=n_exec, signals=signals)
 
     def _lookahead(self, env: int, chunk: np.ndarray, obs: np.ndarray, prev: np.ndarray
