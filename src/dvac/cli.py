@@ -1,4 +1,5 @@
-"""The ``dvac`` command line: collect, train, eval, bench, analyze, calibrate, report, fit-gate, import-lerobot.
+"""The ``dvac`` command line: collect, train, eval, bench, analyze, calibrate, report, fit-gate, label, merge-runs,
+compare-trainings, import-lerobot.
 
 Every subcommand is a thin layer over a Python function of :mod:`dvac.bench`; ``dvac SUBCOMMAND --help``
 documents every flag and its default. Bad input exits with a message that names the parameter and the
@@ -436,6 +437,27 @@ def _compare_trainings(cmd: CompareTrainings) -> None:
         print(f"[dvac] training pair: {path}")
 
 
+@dataclass(frozen=True)
+class MergeRuns:
+    """Merge finished bench runs of disjoint cases (slices of one preset, e.g. by --tasks) into one run directory."""
+
+    out: _arg(Path, metavar="OUT", positional=True)
+    """The merged run directory (must not exist): the run `dvac bench` over every slice's cases would write."""
+    sources: _arg(tuple[Path, ...], metavar="RUN_DIR [RUN_DIR ...]", hint="(required)", positional=True)
+    """Two or more finished `dvac bench` run directories with the same preset and recipe and disjoint cases."""
+    report: bool = True
+    """Write the merged run's summary and report."""
+
+
+def _merge_runs(cmd: MergeRuns) -> None:
+    from .bench.merge import merge_runs
+    from .bench.pipeline import finish_run
+
+    out = merge_runs(cmd.sources, cmd.out)
+    print(f"[dvac] merged {len(cmd.sources)} runs: {out}")
+    finish_run(out, report=cmd.report)
+
+
 def _report(cmd: Report) -> None:
     from .bench.report import build_report
 
@@ -472,6 +494,7 @@ COMMANDS: dict[str, tuple[type, Any]] = {
     "analyze": (Analyze, _analyze), "report": (Report, _report), "calibrate": (Calibrate, _calibrate),
     "fit-gate": (FitGate, _fit_gate), "import-lerobot": (ImportLerobot, _import_lerobot),
     "label": (Label, _label), "compare-trainings": (CompareTrainings, _compare_trainings),
+    "merge-runs": (MergeRuns, _merge_runs),
 }
 """Subcommand name -> (its arguments' dataclass, the function that runs it)."""
 

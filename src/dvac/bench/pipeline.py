@@ -27,7 +27,7 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -104,13 +104,13 @@ def prepare_data(
     from .data import collect
 
     out = {}
-    for i, task in enumerate(preset.tasks):
+    for task in preset.tasks:
         path = run_dir / "data" / task
         _log(f"demonstrations for {task}: {path}")
         collect(
             task,
             preset.demos_per_task,
-            seed=1000 * i,
+            seed=preset.demo_seed(task),
             action_noise_std=preset.demo_action_noise,
             perturb_fraction=preset.demo_perturb_fraction,
             modes=preset.demo_modes,
@@ -510,6 +510,17 @@ def finish_run(run_dir: str | os.PathLike, *, report: bool) -> tuple[dict[str, A
     return summary, run.notes
 
 
+def recorded_inference(paths: Iterable[str | os.PathLike]) -> tuple[float, int]:
+    """(inference seconds, policy calls) summed over the episodes recorded in ``paths`` (absent files: none);
+    their ratio is a run's measured latency per policy call."""
+    seconds, calls = 0.0, 0
+    for path in paths:
+        for rec in read_jsonl(path):
+            seconds += float(rec.get("inference_time_s", 0.0))
+            calls += int(rec.get("policy_calls", 0))
+    return seconds, calls
+
+
 def write_run_manifest(
     run_dir: Path, kind: str, preset: BenchPreset, units: list[WorkUnit], *, wall_time_s: float | None = None,
     stage_s: dict[str, Any] | None = None, job_s: list[dict[str, Any]] | None = None,
@@ -517,11 +528,7 @@ def write_run_manifest(
     """run.json: what the run is, what it plans, and measured timing (policy latency from the episodes;
     ``stage_s``: this invocation's wall seconds per stage, with its worker count and runner; ``job_s``:
     each job's start and end when training and evaluation ran as one graph, :func:`train_and_evaluate`)."""
-    latency, calls = 0.0, 0
-    for u in units:
-        for rec in read_jsonl(u.path):
-            latency += float(rec.get("inference_time_s", 0.0))
-            calls += int(rec.get("policy_calls", 0))
+    latency, calls = recorded_inference(u.path for u in units)
     write_plan(
         run_dir, kind=kind, preset=preset.name, config=preset.to_dict(), versions=run_versions(),
         units=[PlannedUnit(u.unit_key, tuple(u.seeds)) for u in units],

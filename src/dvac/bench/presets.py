@@ -45,6 +45,18 @@ SMOKE_PEERS = (
 )
 """One method of each peer family, for the smoke preset."""
 
+DEMO_SEED_STRIDE = 1000
+"""The layout seeds of two tasks' demonstrations are this far apart (the attempts of one task stay below it)."""
+
+
+def named_demo_seed(task: str) -> int:
+    """The demonstrations' first layout seed of a task outside a preset: fixed by the task's name alone, in
+    [100,000, 400,000) on the stride (above any position's seed, below the labelling and evaluation seeds)."""
+    import zlib
+
+    return DEMO_SEED_STRIDE * (100 + zlib.crc32(task.encode()) % 300)
+
+
 MULTIMODAL_TASKS = ("push-v3", "pick-place-v3", "reach-v3", "assembly-v3", "sweep-into-v3")
 """The multimodal presets' tasks: those of the quick tasks and of the tasks where a route is chosen on a transport
 leg (a free reach; carrying the wrench to the peg; sweeping the puck into the hole) on which every mode of K = 2
@@ -94,6 +106,11 @@ class BenchPreset:
     demo_perturb_fraction: float = 0.0
     """Share of recovery demonstrations, ``collect(..., perturb_fraction=...)``: the object displaced as in the
     ``perturbed`` condition (default window and magnitude) and the expert recovering; 0 = none."""
+    demo_seeds: tuple[tuple[str, int], ...] = ()
+    """(task, seed) pairs: the layout seed of each listed task's first demonstration attempt. A task not listed
+    gets 1000 x its position among the cases' tasks, the rule every preset's own runs use; :meth:`with_cases`
+    lists every task it keeps, so a run of some of the tasks (``--tasks``) collects the demonstrations the
+    whole preset would (see :meth:`demo_seed`)."""
     demo_modes: int = 1
     """K, the expert's modes in the demonstrations, ``collect(..., modes=K)`` (:mod:`dvac.bench.envs.modes`: a
     detour left / right / above on the task's transport leg, drawn per layout seed); 1 = MetaWorld's expert."""
@@ -136,6 +153,7 @@ class BenchPreset:
         require_int("latency_steps", self.latency_steps, low=0)
         require_float("demo_perturb_fraction", self.demo_perturb_fraction, low=0.0, high=1.0)
         self._check_demo_modes()
+        self._check_demo_seeds()
         require_bool("record_hand_path", self.record_hand_path)
         for method in self.methods:
             parse_method(method)  # a gate's name by its syntax: its artifact is resolved when a run starts
@@ -159,6 +177,28 @@ class BenchPreset:
             if without:
                 raise ValueError(f"demo_modes={self.demo_modes} needs tasks with modes ({sorted(MODE_TASKS)}); "
                                  f"these have none: {without}")
+
+    def _check_demo_seeds(self) -> None:
+        if isinstance(self.demo_seeds, str) or not all(
+                isinstance(pair, tuple | list) and len(pair) == 2 for pair in self.demo_seeds):
+            raise ValueError(f"demo_seeds must be (task, seed) pairs, got demo_seeds={self.demo_seeds!r}")
+        pairs = tuple((task, require_int(f"demo_seeds[{task!r}]", seed, low=0)) for task, seed in self.demo_seeds)
+        names = [task for task, _ in pairs]
+        stray = sorted(set(names) - set(self.tasks))
+        if stray or len(set(names)) != len(names):
+            raise ValueError(f"demo_seeds must name each of the cases' tasks {list(self.tasks)} at most once, "
+                             f"got demo_seeds={[list(p) for p in pairs]}")
+        object.__setattr__(self, "demo_seeds", pairs)
+
+    def demo_seed(self, task: str) -> int:
+        """The layout seed of ``task``'s first demonstration attempt (``collect(..., seed=...)``): its entry in
+        :attr:`demo_seeds`, else 1000 x the task's position among :attr:`tasks`."""
+        listed = dict(self.demo_seeds)
+        if task in listed:
+            return listed[task]
+        if task not in self.tasks:
+            raise ValueError(f"task={task!r} is not one of the preset's tasks {list(self.tasks)}")
+        return DEMO_SEED_STRIDE * self.tasks.index(task)
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -204,7 +244,9 @@ class BenchPreset:
                 raise ValueError(f"unknown condition(s) {unknown}; valid conditions: {', '.join(CONDITIONS)}")
         tasks = tasks or self.tasks
         conditions = conditions or self.conditions
-        return dataclasses.replace(self, cases=tuple((t, c) for t in tasks for c in conditions))
+        # Each task keeps the demonstrations it has in the whole preset; one from outside gets a seed of its name.
+        seeds = tuple((t, self.demo_seed(t) if t in self.tasks else named_demo_seed(t)) for t in tasks)
+        return dataclasses.replace(self, cases=tuple((t, c) for t in tasks for c in conditions), demo_seeds=seeds)
 
     @classmethod
     def from_dict(cls, data: Any) -> BenchPreset:
@@ -233,6 +275,10 @@ class BenchPreset:
             del d["record_hand_path"]
         if not self.gate_dirs:  # likewise absent when none
             del d["gate_dirs"]
+        if self.demo_seeds:
+            d["demo_seeds"] = [list(pair) for pair in self.demo_seeds]
+        else:  # likewise absent when every task's seed is its position's
+            del d["demo_seeds"]
         return d
 
 

@@ -1,0 +1,200 @@
+"""Benchmark runs made in slices, merged into the one run they add up to.
+
+A sweep too long for one machine or one sitting is run in slices: ``dvac bench --preset P --tasks A`` on one
+machine, ``--tasks B`` on another (or later). :func:`merge_runs` makes of them the run directory that
+``dvac bench --preset P --tasks A B`` would have written: the union of their plans, their episode files,
+checkpoints, demonstrations, gate artifacts and mode-template caches, copied as they are. Its analysis, report,
+``dvac compare-trainings`` and ``dvac label`` then treat the slices as one run (pooled gaps over every case),
+and ``dvac bench`` on it with the same preset and tasks resumes it like any run.
+
+Refused, naming the difference, because the merged numbers would then not be one run's:
+
+* a source that is not a finished bench run, or is being written (its lock is held);
+* recipes that differ in anything but the cases, the worker count, the environments stepped together and the
+  gate directories (none of which changes an episode; ``num_envs`` is outside every episode's fingerprint);
+* the versions of a package in the episode fingerprint (dvac, MetaWorld, MuJoCo, torch, NumPy) or the control
+  period;
+* a case (task, condition) in two sources, and a multi-task recipe (its one policy is trained on every case of
+  a slice, so two slices hold two different policies);
+* an output directory that exists.
+
+The merge is written into a temporary sibling directory and renamed into place, so an interrupted merge leaves
+no half-written run. ``run.json`` records each source (path, versions, wall time) in ``merged_from``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from dvac.rundir import EPISODES_DIR, GATES_DIR, Plan, PlannedUnit, lock_run_dir, read_plan, write_plan
+
+from .fingerprint import FINGERPRINT_PACKAGES
+from .pipeline import _checkpoint_name, recorded_inference
+from .presets import BenchPreset
+
+__all__ = ["MERGE_EXEMPT_FIELDS", "merge_runs"]
+
+MERGE_EXEMPT_FIELDS = frozenset({"cases", "demo_seeds", "workers", "num_envs", "gate_dirs"})
+"""The recipe fields slices may differ in: which cases they ran (and their tasks' demonstration seeds), and
+settings that change no episode."""
+
+
+def _check_sources(plans: Sequence[Plan]) -> None:
+    first = plans[0]
+    for plan in plans:
+        where = str(plan.path.parent)
+        if plan.kind != "bench":
+            raise ValueError(f"sources must be `dvac bench` runs; {where!r} was written by `dvac {plan.kind}`")
+        if plan.document.get("status") != "complete":
+            raise ValueError(f"source {where!r} is not finished (status={plan.document.get('status')!r}): "
+                             "resume it with the same `dvac bench` command first")
+        if plan.config.get("multitask"):
+            raise ValueError(f"source {where!r} trains one multi-task policy on its cases: slices of such a "
+                             "run hold different policies and cannot be merged")
+        if plan.preset != first.preset:
+            raise ValueError(f"sources ran different presets: {first.preset!r} ({str(first.path.parent)!r}) "
+                             f"vs {plan.preset!r} ({where!r})")
+        differ = sorted(k for k in set(plan.config) | set(first.config)
+                        if k not in MERGE_EXEMPT_FIELDS and plan.config.get(k) != first.config.get(k))
+        if differ:
+            name = differ[0]
+            raise ValueError(f"sources differ in their recipe's {', '.join(differ)}: {name}="
+                             f"{first.config.get(name)!r} in {str(first.path.parent)!r} vs "
+                             f"{plan.config.get(name)!r} in {where!r}")
+        for package in FINGERPRINT_PACKAGES:
+            if plan.versions.get(package) != first.versions.get(package):
+                raise ValueError(f"sources ran different {package} versions: {first.versions.get(package)!r} in "
+                                 f"{str(first.path.parent)!r} vs {plan.versions.get(package)!r} in {where!r}")
+        if plan.document.get("control_period_s") != first.document.get("control_period_s"):
+            raise ValueError(f"sources differ in control_period_s: {first.document.get('control_period_s')!r} vs "
+                             f"{plan.document.get('control_period_s')!r} in {where!r}")
+    seeds: dict[str, tuple[int, str]] = {}
+    for plan in plans:
+        where, preset = str(plan.path.parent), BenchPreset.from_dict(dict(plan.config))
+        for task in preset.tasks:
+            seed = preset.demo_seed(task)
+            if seeds.setdefault(task, (seed, where))[0] != seed:
+                raise ValueError(f"{task}'s demonstrations were collected from seed {seeds[task][0]} in "
+                                 f"{seeds[task][1]!r} and from seed {seed} in {where!r}: two different policies")
+    owner: dict[tuple[str, str], str] = {}
+    for plan in plans:
+        for task, condition in plan.config["cases"]:
+            where = str(plan.path.parent)
+            if (task, condition) in owner:
+                raise ValueError(f"case ({task}, {condition}) is in two sources, {owner[(task, condition)]!r} "
+                                 f"and {where!r}: slices to merge must hold disjoint cases")
+            owner[(task, condition)] = where
+
+
+def _copy_file(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(src, dst)
+
+
+def _copy_source(source: Path, plan: Plan, staging: Path) -> None:
+    """Copy what the run of ``plan`` consists of: its planned units' episode files, and for its tasks the
+    demonstrations, the checkpoints of every training seed and the mode templates; every gate artifact."""
+    from .analysis.choice_window import TEMPLATES_DIR
+
+    for unit in plan.units:
+        path = source / EPISODES_DIR / unit.key.filename
+        if path.is_file():
+            _copy_file(path, staging / EPISODES_DIR / unit.key.filename)
+    tasks = list(dict.fromkeys(task for task, _ in plan.config["cases"]))
+    seeds = list(plan.config.get("train_seeds", [0]))
+    for task in tasks:
+        trees = [Path("data") / task, *(Path("checkpoints") / _checkpoint_name(task, s) for s in seeds)]
+        for tree in trees:
+            if (staging / tree).is_dir():  # the task's other conditions came from an earlier source
+                _check_same_tree(staging / tree, source / tree)
+            elif (source / tree).is_dir():
+                shutil.copytree(source / tree, staging / tree)
+        templates = source / TEMPLATES_DIR / f"{task}.json"
+        if templates.is_file():
+            _copy_file(templates, staging / TEMPLATES_DIR / templates.name)
+    gates = source / GATES_DIR
+    for artifact in sorted(gates.glob("*.json")) if gates.is_dir() else ():
+        target = staging / GATES_DIR / artifact.name
+        if target.exists():  # named by its SHA-256: the same name is the same artifact
+            if target.read_bytes() != artifact.read_bytes():
+                raise ValueError(f"gate artifact {artifact.name} differs between sources ({artifact})")
+            continue
+        _copy_file(artifact, target)
+
+
+def _check_same_tree(copied: Path, other: Path) -> None:
+    """Refuse a second copy of a task's demonstrations or checkpoint unless its files are the first's."""
+    files = sorted(p.relative_to(copied) for p in copied.rglob("*") if p.is_file())
+    theirs = sorted(p.relative_to(other) for p in other.rglob("*") if p.is_file()) if other.is_dir() else []
+    if files != theirs or any((copied / f).read_bytes() != (other / f).read_bytes() for f in files):
+        raise ValueError(f"{other} differs from the copy of it in another source: the slices' cases of this task "
+                         "were not run with the same demonstrations or policy")
+
+
+def merge_runs(sources: Sequence[str | os.PathLike], out: str | os.PathLike) -> Path:
+    """Merge finished bench runs of disjoint cases (slices of one recipe) into the new run directory ``out``.
+
+    The merged ``run.json`` plans every source's units (in the sources' order), holds the recipe with the
+    cases of every source (and the first source's worker count, environments per batch and gate
+    directories, which change no episode), and the policy latency over all their calls; ``merged_from`` lists
+    each source's path, versions, wall time and stage times. Its summary and report are not written here
+    (``dvac report OUT``).
+
+    Raises:
+        ValueError: fewer than two sources, a source listed twice, ``out`` exists, or anything in the module
+            docstring's list of refusals.
+        FileNotFoundError: a source is no run directory.
+    """
+    paths = [Path(s) for s in sources]
+    if len(paths) < 2:
+        raise ValueError(f"sources must name at least two runs to merge, got {len(paths)}")
+    if len({p.resolve() for p in paths}) != len(paths):
+        raise ValueError(f"sources must be distinct, got {[str(p) for p in paths]}")
+    out = Path(out)
+    if out.exists():
+        raise ValueError(f"out={str(out)!r} exists: the merged run is written into a new directory")
+    plans = [read_plan(p) for p in paths]
+    _check_sources(plans)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.merging-", dir=out.parent))
+    try:
+        with contextlib.ExitStack() as locks:
+            for path in paths:  # refused at once where another process writes a source
+                locks.enter_context(lock_run_dir(path))
+            plans = [read_plan(p) for p in paths]  # again under the locks: nobody wrote in between
+            _check_sources(plans)
+            for path, plan in zip(paths, plans):
+                _copy_source(path, plan, staging)
+            seconds, calls = recorded_inference(path / EPISODES_DIR / unit.key.filename
+                                                for path, plan in zip(paths, plans) for unit in plan.units)
+        first = plans[0]
+        config = dict(first.config)
+        config["cases"] = [list(case) for plan in plans for case in plan.config["cases"]]
+        seeds = {task: preset.demo_seed(task) for plan in plans
+                 for preset in [BenchPreset.from_dict(dict(plan.config))] for task in preset.tasks}
+        config["demo_seeds"] = [[task, seed] for task, seed in seeds.items()]
+        units: list[PlannedUnit] = [unit for plan in plans for unit in plan.units]
+        write_plan(
+            staging, kind="bench", preset=first.preset, config=config, versions=dict(first.versions), units=units,
+            control_period_s=first.document.get("control_period_s"),
+            policy_latency_s=seconds / calls if calls else None,
+            status="complete",
+            merged_from=[_provenance(path, plan) for path, plan in zip(paths, plans)],
+        )
+        os.rename(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out
+
+
+def _provenance(path: Path, plan: Plan) -> dict[str, Any]:
+    doc = plan.document
+    return {"run_dir": str(path.resolve()), "cases": [list(c) for c in plan.config["cases"]],
+            "versions": dict(plan.versions), "wall_time_s": doc.get("wall_time_s"), "stage_s": doc.get("stage_s")}
