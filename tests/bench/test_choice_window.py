@@ -20,11 +20,12 @@ from dvac.rundir import UnitKey
 H = 4
 
 
-def _episode(method, seed, v_in, v_out, n_in, n_out, window=(20, 30), steps=60, hand_path=None):
+def _episode(method, seed, v_in, v_out, n_in, n_out, window=(20, 30), steps=60, hand_path=None, task="reach-v3"):
     """Calls every 4 steps; those whose chunk [s, s+4) overlaps ``window`` get (v_in, n_in), the rest (v_out, n_out)."""
     call_steps = np.arange(0, steps, 4)
     inside = spans_window(call_steps, H, window)
-    return SimpleNamespace(method=method, seed=seed, chunk_size=H, call_steps=call_steps,
+    return SimpleNamespace(method=method, seed=seed, task=task, condition="clean", train_seed=0,
+                           chunk_size=H, call_steps=call_steps,
                            v_total=np.where(inside, v_in, v_out).astype(float),
                            n_exec=np.where(inside, n_in, n_out).astype(np.int64), hand_path=hand_path)
 
@@ -149,3 +150,24 @@ def test_evaluation_records_carry_the_end_effector_path_when_asked(tmp_path):
     assert episode.hand_path.shape == (12, 3) and np.allclose(episode.hand_path[0], obs[:3], atol=6e-4)
     with pytest.raises(ValueError, match="hand_path must have one"):
         Episode.from_record({**record, "hand_path": record["hand_path"][:5]})
+
+
+def test_the_summary_pools_cases_with_each_case_s_layouts_its_own():
+    """Two tasks on the same layout seed: pooled, they are two layouts (not one), each read on its own task's
+    window, and the switch counts are every case's episodes."""
+    tpl = _templates()
+    crossing = tpl.paths[0].copy()
+    crossing[22:] = tpl.paths[1][22:]
+    late = ModeTemplates(0, tpl.paths, (20, 36))
+    keys = [UnitKey("reach-v3", "clean", "dvac", 0), UnitKey("push-v3", "clean", "dvac", 0)]
+    episodes = {keys[0]: (_episode("dvac", 0, 3.0, 1.0, 2, 8, window=tpl.window, steps=60, hand_path=crossing),),
+                keys[1]: (_episode("dvac", 0, 5.0, 1.0, 4, 8, window=late.window, steps=60, hand_path=tpl.paths[0],
+                                   task="push-v3"),)}
+    run = SimpleNamespace(config={"demo_modes": 2}, units=keys, episodes=episodes, run_dir=None)
+    summary = choice_window_summary(run, templates={"reach-v3": {0: tpl}, "push-v3": {0: late}}, resamples=20)
+    (row,) = summary["pooled"]["rows"]
+    assert summary["pooled"]["cases"] == 2 and summary["pooled"]["layouts_with_window"] == 2
+    assert row["layouts"] == 2
+    assert row["v_diff"]["mean"] == pytest.approx((2.0 + 4.0) / 2)
+    assert row["n_exec_diff"]["mean"] == pytest.approx((-6 - 4) / 2)
+    assert row["switch_episodes"] == 2 and row["switches_mean"] == 0.5 and row["switched_share"] == 0.5

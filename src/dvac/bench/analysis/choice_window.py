@@ -155,15 +155,18 @@ def _window_means(ep: Any, window: tuple[int, int]) -> tuple[float, float, float
             float(ep.n_exec[inside].mean()), float(ep.n_exec[~inside].mean()))
 
 
-def window_contrast(episodes: Sequence[Any], windows: Mapping[int, tuple[int, int] | None], *,
-                    resamples: int = _RESAMPLES, seed: int = 0) -> list[dict[str, Any]]:
+def window_contrast(episodes: Sequence[Any], windows: Mapping[Hashable, tuple[int, int] | None], *,
+                    resamples: int = _RESAMPLES, seed: int = 0,
+                    layout: Callable[[Any], Hashable] | None = None) -> list[dict[str, Any]]:
     """Per method (first-seen order): V_total and N_exec at calls spanning the window vs the other calls.
 
     Args:
         episodes: :class:`~dvac.bench.analysis.run.Episode` objects (``method``, ``seed``, ``chunk_size``,
             ``call_steps``, ``v_total``, ``n_exec``) of one case.
-        windows: layout seed -> its choice window (None or absent: the layout is left out).
+        windows: layout -> its choice window (None or absent: the layout is left out).
         resamples, seed: the bootstrap over layouts.
+        layout: an episode's key in ``windows``: its layout seed within one case (default,
+            :func:`layout_seed`), :func:`case_layout` to pool several cases (each case's layouts its own).
 
     Returns:
         One row per method: ``layouts`` (those with calls both inside and outside), the per-layout means
@@ -171,10 +174,11 @@ def window_contrast(episodes: Sequence[Any], windows: Mapping[int, tuple[int, in
         paired differences inside - outside with their CIs (``v_diff``, ``n_exec_diff``: ``{mean, ci95}``).
     """
     resamples = require_int("resamples", resamples, low=1)
+    layout = layout or layout_seed
     per_method: dict[str, list[tuple[float, float, float, float]]] = {}
     for ep in episodes:
         rows = per_method.setdefault(ep.method, [])
-        window = windows.get(int(ep.seed))
+        window = windows.get(layout(ep))
         means = None if window is None else _window_means(ep, window)
         if means is not None:
             rows.append(means)
@@ -347,8 +351,9 @@ def choice_window_summary(run: Any, *, templates: Mapping[str, Mapping[int, Mode
 
     Per case (task, condition, train seed): :func:`window_contrast` of every method and, where the episode
     records carry the end-effector path (``hand_path``), mode switches per episode per method (mean and
-    the share of episodes with any). ``templates``: task -> seed -> templates (default: the run's cache,
-    rolled out on first use).
+    the share of episodes with any); ``pooled``: the same over every case's layouts (each case's layouts its
+    own, :func:`case_layout`; switches over every case's episodes). ``templates``: task -> seed -> templates
+    (default: the run's cache, rolled out on first use).
     """
     num_modes = run_num_modes(run)
     if num_modes < 2:
@@ -358,6 +363,7 @@ def choice_window_summary(run: Any, *, templates: Mapping[str, Mapping[int, Mode
     for key in run.units:
         cases.setdefault((key.task, key.condition, key.train_seed), []).extend(run.episodes[key])
     out = []
+    all_episodes, all_windows, all_switches = [], {}, {}
     for (task, condition, train_seed), episodes in cases.items():
         seeds = sorted({int(ep.seed) for ep in episodes})
         by_seed = (templates or {}).get(task) or cached_templates(run.run_dir, task, seeds, num_modes, max_steps)
@@ -371,14 +377,27 @@ def choice_window_summary(run: Any, *, templates: Mapping[str, Mapping[int, Mode
             n = count_mode_switches(path, tpl)
             if n is not None:
                 switches.setdefault(ep.method, []).append(n)
-        rows = window_contrast(episodes, windows, resamples=resamples, seed=seed)
-        for row in rows:
-            counts = np.asarray(switches.get(row["method"], []), dtype=np.float64)
-            row["switch_episodes"] = int(counts.size)
-            row["switches_mean"] = float(counts.mean()) if counts.size else None
-            row["switched_share"] = float((counts > 0).mean()) if counts.size else None
+        rows = _with_switches(window_contrast(episodes, windows, resamples=resamples, seed=seed), switches)
         out.append({"task": task, "condition": condition, "train_seed": train_seed,
                     "layouts_with_window": sum(w is not None for w in windows.values()), "rows": rows})
+        all_episodes += episodes
+        all_windows.update({(task, condition, train_seed, s): w for s, w in windows.items()})
+        for method, counts in switches.items():
+            all_switches.setdefault(method, []).extend(counts)
+    pooled = _with_switches(window_contrast(all_episodes, all_windows, resamples=resamples, seed=seed,
+                                            layout=case_layout), all_switches)
     return {"num_modes": num_modes, "window": "union over the modes of [detour start, via-point + as many steps "
             "again) of the modes' noise-free expert rollouts on each evaluation layout",
-            "switch_margin_m": DEFAULT_SWITCH_MARGIN_M, "cases": out}
+            "switch_margin_m": DEFAULT_SWITCH_MARGIN_M, "cases": out,
+            "pooled": {"cases": len(out), "layouts_with_window": sum(c["layouts_with_window"] for c in out),
+                       "rows": pooled}}
+
+
+def _with_switches(rows: list[dict[str, Any]], switches: Mapping[str, Sequence[int]]) -> list[dict[str, Any]]:
+    """Add each method's mode-switch counts (episodes counted, mean, share with any) to its contrast row."""
+    for row in rows:
+        counts = np.asarray(switches.get(row["method"], []), dtype=np.float64)
+        row["switch_episodes"] = int(counts.size)
+        row["switches_mean"] = float(counts.mean()) if counts.size else None
+        row["switched_share"] = float((counts > 0).mean()) if counts.size else None
+    return rows

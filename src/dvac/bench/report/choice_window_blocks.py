@@ -34,15 +34,20 @@ def choice_window_blocks(summary: Mapping[str, Any]) -> list[Any]:
                         "of the end-effector path between the modes' templates inside the window (hysteresis "
                         f"{summary['switch_margin_m']} m)."),
     ]
-    for case in summary["cases"]:
-        blocks.append(Block("p", text=f"{case['task']} {case['condition']} (train seed {case['train_seed']}): "
-                                      f"{case['layouts_with_window']} layouts with a window."))
+    pooled = summary.get("pooled")
+    sections = [(f"{case['task']} {case['condition']} (train seed {case['train_seed']}): "
+                 f"{case['layouts_with_window']} layouts with a window.", case["rows"]) for case in summary["cases"]]
+    if pooled and pooled["cases"] > 1:
+        sections.insert(0, (f"Pooled over {pooled['cases']} cases ({pooled['layouts_with_window']} layouts with a "
+                            "window, each case's layouts its own).", pooled["rows"]))
+    for text, rows in sections:
+        blocks.append(Block("p", text=text))
         blocks.append(table(
             ("method", "layouts", "V_total in", "V_total out", "Δ V_total [95% CI]", "N_exec in", "N_exec out",
              "Δ N_exec [95% CI]", "switches / episode", "share switching"),
             [(r["method"], r["layouts"], fmt(r["v_inside"], 3), fmt(r["v_outside"], 3), _with_ci(r["v_diff"]),
               fmt(r["n_exec_inside"], 1), fmt(r["n_exec_outside"], 1), _with_ci(r["n_exec_diff"], 2),
               fmt(r["switches_mean"], 2), fmt(r["switched_share"], 2))
-             for r in case["rows"]],
+             for r in rows],
         ))
     return blocks

@@ -119,7 +119,9 @@ def training_pair_blocks(comparison: Mapping[str, Any]) -> list[Block]:
                         "layouts]; the same outside the window; N_exec in − out within each run; mode switches "
                         "per episode (both runs read on the same templates)."),
         Block("h2", text="Pooled over cases (each case's layouts its own)"),
-        table(_MECHANISM_HEADERS, _mechanism_rows(comparison["step_matched_pooled"], {"multimodal": {}, "control": {}})),
+        table(_MECHANISM_HEADERS, _mechanism_rows(comparison["step_matched_pooled"], {
+            side: {r["method"]: r for r in (comparison["choice_window"][side].get("pooled") or {}).get("rows", [])}
+            for side in ("multimodal", "control")})),
     ]
     for entry in comparison["step_matched"]:
         key = (entry["task"], entry["condition"], entry["train_seed"])
