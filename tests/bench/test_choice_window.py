@@ -171,3 +171,13 @@ def test_the_summary_pools_cases_with_each_case_s_layouts_its_own():
     assert row["v_diff"]["mean"] == pytest.approx((2.0 + 4.0) / 2)
     assert row["n_exec_diff"]["mean"] == pytest.approx((-6 - 4) / 2)
     assert row["switch_episodes"] == 2 and row["switches_mean"] == 0.5 and row["switched_share"] == 0.5
+
+    # The report lays the pooled rows out first, beside one table per case; one case alone gets no pooled table.
+    from dvac.bench.report.choice_window_blocks import choice_window_blocks
+
+    blocks = choice_window_blocks(summary)
+    tables = [b for b in blocks if b.kind == "table"]
+    assert len(tables) == 3 and any("Pooled over 2 cases" in b.text for b in blocks)
+    assert tables[0].rows[0][1] == "2" and tables[0].rows[0][4].startswith("3.000")
+    one = {**summary, "cases": summary["cases"][:1], "pooled": {**summary["pooled"], "cases": 1}}
+    assert len([b for b in choice_window_blocks(one) if b.kind == "table"]) == 1
