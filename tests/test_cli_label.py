@@ -41,8 +41,10 @@ def test_label_uses_the_bench_runs_policy_and_settings_on_training_layouts(bench
     assert unit["seeds"] == [LABEL_SEED_BASE, LABEL_SEED_BASE + 1] and max(unit["seeds"]) < EVAL_SEED_BASE
     assert unit["env"] == {"max_episode_steps": bench_units["max_episode_steps"]}
     assert (unit["eval"]["num_envs"], unit["eval"]["num_steps"]) == (bench_units["num_envs"], bench_units["num_steps"])
-    source = json.loads((out / "run.json").read_text())["config"]["source"]
+    manifest = json.loads((out / "run.json").read_text())
+    source = manifest["config"]["source"]
     assert source["bench_dir"] == str(bench_run) and source["method"] == METHOD
+    assert manifest["status"] == "complete" and manifest["wall_time_s"] > 0
     decisions = load_decisions(out)
     assert decisions.features.shape[1] == len(FEATURE_NAMES) and decisions.features.shape[0] >= 2
     assert set(decisions.task.tolist()) == {"button-press-topdown-v3"}

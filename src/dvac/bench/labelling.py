@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -59,18 +60,27 @@ def run_labelling(units: Sequence[Any], runner: Any = None, *, progress: bool = 
     if not units or len({u.run_dir for u in units}) != 1:
         raise ValueError(f"units must be non-empty and share one run_dir, got {sorted({u.run_dir for u in units})}")
     run_dir = units[0].run_dir
+    started = time.time()
     with lock_run_dir(run_dir), labelling_registered():
         config: dict[str, Any] = {"units": [u.to_dict() for u in units]}
         if source is not None:
             config["source"] = dict(source)
-        write_plan(run_dir, kind="eval", preset=LABEL_KIND, config=config,
-                   versions=run_versions(), units=[PlannedUnit(u.unit_key, tuple(u.seeds)) for u in units],
-                   control_period_s=0.0125, status="running")
+
+        def plan(**timing: Any) -> None:
+            write_plan(run_dir, kind="eval", preset=LABEL_KIND, config=config,
+                       versions=run_versions(), units=[PlannedUnit(u.unit_key, tuple(u.seeds)) for u in units],
+                       control_period_s=0.0125, **timing)
+
+        plan(status="running")
         if runner is None:
-            return [run_unit(unit) for unit in units]
-        prepare_units(list(units))  # stale records (another policy, other settings) are refused before any work
-        evaluate_units(list(units), runner, progress=progress)
-        return []
+            results = [run_unit(unit) for unit in units]
+        else:
+            prepare_units(list(units))  # stale records (another policy, other settings) are refused before any work
+            evaluate_units(list(units), runner, progress=progress)
+            results = []
+        # Only a run whose every unit finished says so (an interrupted one stays "running" and resumes).
+        plan(wall_time_s=time.time() - started, status="complete")
+        return results
 
 
 def label_bench_run(bench_dir: str | os.PathLike[str], out: str | os.PathLike[str], *, episodes: int = 50,
