@@ -32,7 +32,15 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from dvac.rundir import EPISODES_DIR, GATES_DIR, Plan, PlannedUnit, lock_run_dir, read_plan, write_plan
+from dvac.rundir import (
+    EPISODES_DIR,
+    GATES_DIR,
+    Plan,
+    PlannedUnit,
+    lock_run_dir,
+    read_plan,
+    write_plan,
+)
 
 from .fingerprint import FINGERPRINT_PACKAGES
 from .pipeline import _checkpoint_name, recorded_inference
@@ -169,10 +177,10 @@ def merge_runs(sources: Sequence[str | os.PathLike], out: str | os.PathLike) -> 
                 locks.enter_context(lock_run_dir(path))
             plans = [read_plan(p) for p in paths]  # again under the locks: nobody wrote in between
             _check_sources(plans)
-            for path, plan in zip(paths, plans):
+            for path, plan in zip(paths, plans, strict=True):
                 _copy_source(path, plan, staging)
             seconds, calls = recorded_inference(path / EPISODES_DIR / unit.key.filename
-                                                for path, plan in zip(paths, plans) for unit in plan.units)
+                                                for path, plan in zip(paths, plans, strict=True) for unit in plan.units)
         first = plans[0]
         config = dict(first.config)
         config["cases"] = [list(case) for plan in plans for case in plan.config["cases"]]
@@ -185,7 +193,7 @@ def merge_runs(sources: Sequence[str | os.PathLike], out: str | os.PathLike) -> 
             control_period_s=first.document.get("control_period_s"),
             policy_latency_s=seconds / calls if calls else None,
             status="complete",
-            merged_from=[_provenance(path, plan) for path, plan in zip(paths, plans)],
+            merged_from=[_provenance(path, plan) for path, plan in zip(paths, plans, strict=True)],
         )
         os.rename(staging, out)
     except BaseException:
