@@ -122,3 +122,29 @@ def test_the_cli_writes_the_comparison_and_refuses_a_bad_pair(pair, tmp_path, ca
     assert (out / "training_pair.html").is_file()
     assert main(["compare-trainings", str(control.run_dir), str(multimodal.run_dir), "--out", str(out)]) != 0
     assert "demo_modes=1, not > 1" in capsys.readouterr().err
+
+
+def test_the_pooled_mechanism_table_reads_the_pooled_choice_window(pair):
+    """Pooled over both tasks, N_exec in - out and mode switches come from each run's pooled choice-window rows,
+    whose layouts are every case's (the same seed in two tasks is two layouts)."""
+    from dvac.bench.report.render import Block
+    from dvac.bench.report.training_pair_blocks import training_pair_blocks
+
+    multimodal, control, templates = pair
+    out = compare_trainings(multimodal, control, resamples=100, templates=templates)
+    for side in ("multimodal", "control"):
+        block = out["choice_window"][side]
+        cases = {r["method"]: 0 for c in block["cases"] for r in c["rows"]}
+        for c in block["cases"]:
+            for r in c["rows"]:
+                cases[r["method"]] += r["layouts"]
+        pooled = {r["method"]: r for r in block["pooled"]["rows"]}
+        assert block["pooled"]["cases"] == len(TASKS)
+        assert {m: r["layouts"] for m, r in pooled.items()} == cases
+    blocks = training_pair_blocks(out)
+    at = next(i for i, b in enumerate(blocks) if b == Block("h2", text="Pooled over cases (each case's layouts its own)"))
+    table = blocks[at + 1]
+    row = next(r for r in table.rows if r[0] == "dvac-alpha2")
+    expected = {r["method"]: r for r in out["choice_window"]["multimodal"]["pooled"]["rows"]}["dvac-alpha2"]
+    column = table.headers.index("N_exec in − out K>1")
+    assert row[column] != "–" and row[column].startswith(f"{expected['n_exec_diff']['mean']:.2f}")
