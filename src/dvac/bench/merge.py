@@ -53,7 +53,9 @@ MERGE_EXEMPT_FIELDS = frozenset({"cases", "demo_seeds", "workers", "num_envs", "
 settings that change no episode."""
 
 
-def _check_sources(plans: Sequence[Plan]) -> None:
+def _check_sources(plans: Sequence[Plan]) -> dict[str, int]:
+    """Refuse sources that are not slices of one run (the module docstring's list); return task -> the seed
+    its demonstrations were collected from, the same in every source that has the task."""
     first = plans[0]
     for plan in plans:
         where = str(plan.path.parent)
@@ -98,6 +100,7 @@ def _check_sources(plans: Sequence[Plan]) -> None:
                 raise ValueError(f"case ({task}, {condition}) is in two sources, {owner[(task, condition)]!r} "
                                  f"and {where!r}: slices to merge must hold disjoint cases")
             owner[(task, condition)] = where
+    return {task: seed for task, (seed, _) in seeds.items()}
 
 
 def _copy_file(src: Path, dst: Path) -> None:
@@ -176,7 +179,7 @@ def merge_runs(sources: Sequence[str | os.PathLike], out: str | os.PathLike) -> 
             for path in paths:  # refused at once where another process writes a source
                 locks.enter_context(lock_run_dir(path))
             plans = [read_plan(p) for p in paths]  # again under the locks: nobody wrote in between
-            _check_sources(plans)
+            seeds = _check_sources(plans)
             for path, plan in zip(paths, plans, strict=True):
                 _copy_source(path, plan, staging)
             seconds, calls = recorded_inference(path / EPISODES_DIR / unit.key.filename
@@ -184,8 +187,6 @@ def merge_runs(sources: Sequence[str | os.PathLike], out: str | os.PathLike) -> 
         first = plans[0]
         config = dict(first.config)
         config["cases"] = [list(case) for plan in plans for case in plan.config["cases"]]
-        seeds = {task: preset.demo_seed(task) for plan in plans
-                 for preset in [BenchPreset.from_dict(dict(plan.config))] for task in preset.tasks}
         config["demo_seeds"] = [[task, seed] for task, seed in seeds.items()]
         units: list[PlannedUnit] = [unit for plan in plans for unit in plan.units]
         write_plan(

@@ -7,6 +7,7 @@ episodes, methods, step limits); every field is recorded in ``run.json``.
 from __future__ import annotations
 
 import dataclasses
+import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -52,8 +53,6 @@ DEMO_SEED_STRIDE = 1000
 def named_demo_seed(task: str) -> int:
     """The demonstrations' first layout seed of a task outside a preset: fixed by the task's name alone, in
     [100,000, 400,000) on the stride (above any position's seed, below the labelling and evaluation seeds)."""
-    import zlib
-
     return DEMO_SEED_STRIDE * (100 + zlib.crc32(task.encode()) % 300)
 
 
