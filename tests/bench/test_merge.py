@@ -78,6 +78,8 @@ def _plan(run_dir: Path, tasks=("reach",), status="complete", versions=None, **o
     (dict(tasks=("push",), status="running"), "is not finished (status='running')"),
     (dict(tasks=("push",), versions={"torch": "9"}), "different torch versions: '2'"),
     (dict(tasks=("push",), multitask=True), "multi-task policy"),
+    (dict(tasks=("reach",), cases=[["reach-v3", "actuation_noise"]], demo_seeds=[["reach-v3", 7000]]),
+     "reach-v3's demonstrations were collected from seed"),
 ])
 def test_slices_that_are_not_one_run_are_refused(tmp_path, second, message):
     a = _plan(tmp_path / "a")

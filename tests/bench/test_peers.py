@@ -184,6 +184,46 @@ def test_with_cases():
         quick.with_cases(conditions=["foggy"])
 
 
+def test_a_slice_of_a_preset_collects_the_demonstrations_of_the_whole_preset(monkeypatch, tmp_path):
+    """A task's demonstration seed is its position's in the whole preset, whatever else runs beside it: a run of
+    pick-place alone collects from 1000, as the five-task preset does (it used to collect from 0)."""
+    from dvac.bench import data, pipeline
+    from dvac.bench.presets import BenchPreset, named_demo_seed
+
+    whole = get_preset("multimodal")
+    assert [whole.demo_seed(t) for t in whole.tasks] == [1000 * i for i in range(len(whole.tasks))]
+    assert "demo_seeds" not in whole.to_dict()  # every preset's own run.json stays as it was
+    alone = whole.with_cases(["pick-place"])
+    assert alone.demo_seed("pick-place-v3") == whole.demo_seed("pick-place-v3") == 1000
+    assert alone.to_dict()["demo_seeds"] == [["pick-place-v3", 1000]]
+    assert BenchPreset.from_dict(alone.to_dict()) == alone
+    seen = {}
+    monkeypatch.setattr(data, "collect", lambda task, n, *, seed, **kw: seen.setdefault(task, seed))
+    pipeline.prepare_data(alone, tmp_path)
+    assert seen == {"pick-place-v3": 1000}
+    # A task from outside the preset gets a seed of its name, the same in every run, away from the positions'.
+    outside = get_preset("quick").with_cases(["drawer-close", "push"])
+    seed = outside.demo_seed("drawer-close-v3")
+    assert seed == named_demo_seed("drawer-close-v3") and seed % 1000 == 0 and 100_000 <= seed < 400_000
+    assert outside.demo_seed("push-v3") == get_preset("quick").demo_seed("push-v3")
+    with pytest.raises(ValueError, match=r"task='reach-v3' is not one of the preset's tasks"):
+        outside.demo_seed("reach-v3")
+
+
+@pytest.mark.parametrize(("demo_seeds", "message"), [
+    ((("reach-v3", 5),), r"demo_seeds must name each of the cases' tasks"),
+    ((("push-v3", 5), ("push-v3", 6)), r"demo_seeds must name each of the cases' tasks"),
+    ((("push-v3", -1),), r"demo_seeds\['push-v3'\]"),
+    ("push-v3", r"demo_seeds must be \(task, seed\) pairs"),
+])
+def test_bad_demo_seeds_are_refused_naming_them(demo_seeds, message):
+    import dataclasses
+
+    push = get_preset("quick").with_cases(["push"])
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(push, demo_seeds=demo_seeds)
+
+
 @pytest.mark.parametrize(("flags", "message"), [
     (["--tasks", "pusj"], "unknown MetaWorld task(s) ['pusj']; valid tasks:"),
     (["--conditions", "foggy"], "unknown condition(s) ['foggy']"),
