@@ -64,3 +64,22 @@ def test_label_refuses_what_it_cannot_label(bench_run, tmp_path, capsys):
     assert "tasks must name tasks of the bench run" in capsys.readouterr().err
     assert main(["label", str(out), "--out", str(tmp_path / "x")]) != 0
     assert not (out / "run.json").exists()
+
+
+@pytest.mark.slow
+def test_label_tasks_of_a_run_with_several_tasks_demonstration_seeds(bench_run, tmp_path):
+    # A merged run lists each of its tasks' demonstration seeds; labelling some of its tasks keeps theirs.
+    run = tmp_path / "merged"
+    run.mkdir()
+    (run / "checkpoints").symlink_to(bench_run / "checkpoints")
+    manifest = json.loads((bench_run / "run.json").read_text())
+    (task, condition), = manifest["config"]["cases"]
+    manifest["config"]["cases"] = [[task, condition], ["reach-v3", condition]]
+    manifest["config"]["demo_seeds"] = [[task, 7000], ["reach-v3", 1000]]
+    (run / "run.json").write_text(json.dumps(manifest))
+    out = tmp_path / "label"
+    assert main(["label", str(run), "--out", str(out), "--episodes", "1", "--method", METHOD,
+                 "--tasks", task, "--workers", "1"]) == 0
+    (unit,) = _units(out)
+    assert unit["task"] == task and unit["checkpoint"] == str(run / "checkpoints" / f"{task}-s0")
+    assert set(load_decisions(out).task.tolist()) == {task}

@@ -125,7 +125,10 @@ def label_bench_run(bench_dir: str | os.PathLike[str], out: str | os.PathLike[st
             unknown = sorted(set(wanted) - set(preset.tasks))
             if unknown or not wanted:
                 raise ValueError(f"tasks must name tasks of the bench run {list(preset.tasks)}, got tasks={list(tasks)}")
-            preset = dataclasses.replace(preset, cases=tuple(c for c in preset.cases if c[0] in wanted))
+            # The kept tasks keep their demonstration seeds (a merged run lists every task's: the rest are refused).
+            kept = tuple(c for c in preset.cases if c[0] in wanted)
+            preset = dataclasses.replace(preset, cases=kept, demo_seeds=tuple(
+                (t, preset.demo_seed(t)) for t in dict.fromkeys(task for task, _ in kept)))
         preset = dataclasses.replace(preset, methods=(name,), gate_dirs=())
         checkpoints = {}
         for task in preset.tasks:
