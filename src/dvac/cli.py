@@ -439,23 +439,29 @@ def _compare_trainings(cmd: CompareTrainings) -> None:
 
 @dataclass(frozen=True)
 class MergeRuns:
-    """Merge finished bench runs of disjoint cases (slices of one preset, e.g. by --tasks) into one run directory."""
+    """Merge finished bench runs of disjoint cases (slices of one preset, e.g. by --tasks) into one run directory;
+    or labelling runs (dvac label) of disjoint cases, into one table of decisions."""
 
     out: _arg(Path, metavar="OUT", positional=True)
     """The merged run directory (must not exist): the run `dvac bench` over every slice's cases would write."""
     sources: _arg(tuple[Path, ...], metavar="RUN_DIR [RUN_DIR ...]", hint="(required)", positional=True)
-    """Two or more finished `dvac bench` run directories with the same preset and recipe and disjoint cases."""
+    """Two or more finished `dvac bench` run directories with the same preset and recipe and disjoint cases (or
+    `dvac label` runs with the same labelling method, layouts and settings)."""
     report: bool = True
-    """Write the merged run's summary and report."""
+    """Write the merged run's summary and report (bench runs)."""
 
 
 def _merge_runs(cmd: MergeRuns) -> None:
     from .bench.merge import merge_runs
     from .bench.pipeline import finish_run
+    from .rundir import read_plan
 
     out = merge_runs(cmd.sources, cmd.out)
     print(f"[dvac] merged {len(cmd.sources)} runs: {out}")
-    finish_run(out, report=cmd.report)
+    if read_plan(out).kind == "bench":
+        finish_run(out, report=cmd.report)
+    else:  # labelling runs: their decisions are read by the signal map and the gate fit
+        print(f"[dvac] next: dvac analyze {out}; dvac fit-gate {out} --out GATES")
 
 
 def _report(cmd: Report) -> None:

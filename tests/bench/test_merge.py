@@ -121,3 +121,40 @@ def test_the_cli_exits_2_naming_the_difference(tmp_path):
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert "dvac merge-runs: error:" in proc.stderr and "episodes" in proc.stderr
+
+
+LABEL = ["--episodes", "1", "--method", "oracle-label-h16-c8", "--workers", "1"]
+"""A short labelling oracle: the merge's mechanics are under test, not the labels' quality."""
+
+
+@pytest.mark.slow
+def test_labelling_runs_of_two_slices_merge_into_the_labelling_of_both(slices, tmp_path, capsys):
+    import numpy as np
+
+    from dvac.bench.decisions import load_decisions
+
+    first, second, joint = slices
+    labels = {name: tmp_path / f"label-{name}" for name in ("first", "second", "joint", "short")}
+    assert main(["label", str(first), "--out", str(labels["first"]), *LABEL]) == 0
+    assert main(["label", str(second), "--out", str(labels["second"]), *LABEL]) == 0
+    assert main(["label", str(joint), "--out", str(labels["joint"]), *LABEL]) == 0
+    merged = tmp_path / "merged"
+    assert main(["merge-runs", str(merged), str(labels["first"]), str(labels["second"])]) == 0
+    assert f"dvac fit-gate {merged}" in capsys.readouterr().out
+    a, b = load_decisions(merged), load_decisions(labels["joint"])
+    assert sorted(set(a.task.tolist())) == ["button-press-topdown-v3", "reach-v3"]
+    for name in ("task", "seed", "step", "n_exec", "candidates", "features", "reward"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    plan = read_plan(merged)
+    assert plan.document["status"] == "complete"
+    assert [u["checkpoint"] for u in plan.config["units"]] == [
+        str(first / "checkpoints" / "button-press-topdown-v3-s0"), str(second / "checkpoints" / "reach-v3-s0")]
+    # Refused: a case labelled twice, other layouts, a bench run among labelling runs.
+    assert main(["merge-runs", str(tmp_path / "x"), str(labels["first"]), str(labels["joint"])]) == 2
+    assert "labelled in two sources" in capsys.readouterr().err
+    assert main(["label", str(second), "--out", str(labels["short"]), *LABEL, "--seed-offset", "1"]) == 0
+    assert main(["merge-runs", str(tmp_path / "x"), str(labels["first"]), str(labels["short"])]) == 2
+    assert "labelling units differ in seeds" in capsys.readouterr().err
+    assert main(["merge-runs", str(tmp_path / "x"), str(labels["first"]), str(second)]) == 2
+    assert "all be `dvac label` runs or all `dvac bench` runs" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

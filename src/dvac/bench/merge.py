@@ -18,6 +18,10 @@ Refused, naming the difference, because the merged numbers would then not be one
   a slice, so two slices hold two different policies);
 * an output directory that exists.
 
+Labelling runs (``dvac label``) of disjoint cases merge the same way, into the one labelling run whose decisions
+``dvac analyze`` and ``dvac fit-gate`` read as one table: their units must share the labelling method, the
+layout seeds and the evaluation settings (one kind of label, one schema), and the same package versions.
+
 The merge is written into a temporary sibling directory and renamed into place, so an interrupted merge leaves
 no half-written run. ``run.json`` records each source (path, versions, wall time) in ``merged_from``.
 """
@@ -77,10 +81,7 @@ def _check_sources(plans: Sequence[Plan]) -> dict[str, int]:
             raise ValueError(f"sources differ in their recipe's {', '.join(differ)}: {name}="
                              f"{first.config.get(name)!r} in {str(first.path.parent)!r} vs "
                              f"{plan.config.get(name)!r} in {where!r}")
-        for package in FINGERPRINT_PACKAGES:
-            if plan.versions.get(package) != first.versions.get(package):
-                raise ValueError(f"sources ran different {package} versions: {first.versions.get(package)!r} in "
-                                 f"{str(first.path.parent)!r} vs {plan.versions.get(package)!r} in {where!r}")
+        _check_versions(plan, first)
         if plan.document.get("control_period_s") != first.document.get("control_period_s"):
             raise ValueError(f"sources differ in control_period_s: {first.document.get('control_period_s')!r} vs "
                              f"{plan.document.get('control_period_s')!r} in {where!r}")
@@ -101,6 +102,15 @@ def _check_sources(plans: Sequence[Plan]) -> dict[str, int]:
                                  f"and {where!r}: slices to merge must hold disjoint cases")
             owner[(task, condition)] = where
     return {task: seed for task, (seed, _) in seeds.items()}
+
+
+def _check_versions(plan: Plan, first: Plan) -> None:
+    """Refuse a source that ran other versions of a package in the episode fingerprint than the first."""
+    for package in FINGERPRINT_PACKAGES:
+        if plan.versions.get(package) != first.versions.get(package):
+            raise ValueError(f"sources ran different {package} versions: {first.versions.get(package)!r} in "
+                             f"{str(first.path.parent)!r} vs {plan.versions.get(package)!r} in "
+                             f"{str(plan.path.parent)!r}")
 
 
 def _copy_file(src: Path, dst: Path) -> None:
@@ -171,6 +181,8 @@ def merge_runs(sources: Sequence[str | os.PathLike], out: str | os.PathLike) -> 
     if out.exists():
         raise ValueError(f"out={str(out)!r} exists: the merged run is written into a new directory")
     plans = [read_plan(p) for p in paths]
+    if any(_is_labelling(plan) for plan in plans):
+        return _merge_labelling(paths, plans, out)
     _check_sources(plans)
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.merging-", dir=out.parent))
@@ -207,3 +219,78 @@ def _provenance(path: Path, plan: Plan) -> dict[str, Any]:
     doc = plan.document
     return {"run_dir": str(path.resolve()), "cases": [list(c) for c in plan.config["cases"]],
             "versions": dict(plan.versions), "wall_time_s": doc.get("wall_time_s"), "stage_s": doc.get("stage_s")}
+
+
+LABEL_UNIT_SHARED = ("method", "seeds", "env", "eval")
+"""What every unit of merged labelling runs shares: the labelling oracle, its layouts and its settings."""
+
+
+def _is_labelling(plan: Plan) -> bool:
+    from .decisions import LABEL_KIND
+
+    return plan.kind == "eval" and plan.preset == LABEL_KIND
+
+
+def _check_labelling_sources(plans: Sequence[Plan]) -> None:
+    """Refuse labelling runs whose decisions do not make one table: a source that is no finished labelling
+    run, other versions, units that differ in :data:`LABEL_UNIT_SHARED`, a case in two sources."""
+    first = plans[0]
+    first_unit = first.config["units"][0]
+    owner: dict[Any, str] = {}
+    for plan in plans:
+        where = str(plan.path.parent)
+        if not _is_labelling(plan):
+            raise ValueError(f"sources must all be `dvac label` runs or all `dvac bench` runs; {where!r} is a "
+                             f"`dvac {plan.kind}` run (preset {plan.preset!r})")
+        if plan.document.get("status") != "complete":
+            raise ValueError(f"source {where!r} is not finished (status={plan.document.get('status')!r}): "
+                             "resume it with the same `dvac label` command first")
+        _check_versions(plan, first)
+        for unit in plan.config["units"]:
+            for name in LABEL_UNIT_SHARED:
+                if unit.get(name) != first_unit.get(name):
+                    raise ValueError(f"labelling units differ in {name}: {first_unit.get(name)!r} in "
+                                     f"{str(first.path.parent)!r} vs {unit.get(name)!r} in {where!r}: one table "
+                                     "needs one labelling oracle, layouts and settings")
+        for planned in plan.units:
+            if planned.key in owner:
+                raise ValueError(f"case ({planned.key.task}, {planned.key.condition}, train seed "
+                                 f"{planned.key.train_seed}) is labelled in two sources, {owner[planned.key]!r} and "
+                                 f"{where!r}: labelling runs to merge must hold disjoint cases")
+            owner[planned.key] = where
+
+
+def _merge_labelling(paths: Sequence[Path], plans: Sequence[Plan], out: Path) -> Path:
+    """:func:`merge_runs` for labelling runs: the union of their units and episode files, each unit's policy
+    (its checkpoint) as its source recorded it; ``config["source"]`` lists every source's."""
+    _check_labelling_sources(plans)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.merging-", dir=out.parent))
+    try:
+        with contextlib.ExitStack() as locks:
+            for path in paths:
+                locks.enter_context(lock_run_dir(path))
+            plans = [read_plan(p) for p in paths]
+            _check_labelling_sources(plans)
+            for path, plan in zip(paths, plans, strict=True):
+                for unit in plan.units:
+                    episodes = path / EPISODES_DIR / unit.key.filename
+                    if episodes.is_file():
+                        _copy_file(episodes, staging / EPISODES_DIR / unit.key.filename)
+        first = plans[0]
+        config = {"units": [{**unit, "run_dir": str(out)} for plan in plans for unit in plan.config["units"]],
+                  "source": [plan.config.get("source") for plan in plans]}
+        write_plan(
+            staging, kind=first.kind, preset=first.preset, config=config, versions=dict(first.versions),
+            units=[unit for plan in plans for unit in plan.units],
+            control_period_s=first.document.get("control_period_s"), status="complete",
+            merged_from=[{"run_dir": str(path.resolve()), "cases": [[u.key.task, u.key.condition, u.key.train_seed]
+                                                                    for u in plan.units],
+                          "versions": dict(plan.versions), "wall_time_s": plan.document.get("wall_time_s")}
+                         for path, plan in zip(paths, plans, strict=True)],
+        )
+        os.rename(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out
