@@ -423,8 +423,17 @@ def test_every_training_seed_is_analysed_and_reported(tmp_path: Path) -> None:
         assert row["episodes"] == 8 and row["train_seeds"] == [0, 1]
         successes = sum(round(r["success_rate"] * r["episodes"]) for r in per_seed)
         assert row["success_rate"] == pytest.approx(successes / 8)
+    # Per seed, the gaps pooled over that seed's cases (one task here: each is that case's own gap).
+    by_seed = summary["frontier"]["pooled_by_train_seed"]
+    assert [entry["train_seed"] for entry in by_seed] == [0, 1]
+    for entry in by_seed:
+        for p in entry["pooled"]:
+            (row,) = [r for r in summary["rows"] if (r["method"], r["train_seed"]) == (p["method"], entry["train_seed"])]
+            gap = p["frontier"]["calls"]
+            assert (gap is None and row["frontier_gap"] is None) or gap["gap"] == pytest.approx(row["frontier_gap"])
     markdown = paths.markdown.read_text()
     assert "Complete run: all 32 planned episodes finished." in markdown
+    assert "Pooled frontier gaps per training seed" in markdown and "| survives every seed |" in markdown
     assert "t / clean / train seed 1" in markdown and "Pooled over the training seeds [0, 1]" in markdown
     assert (run_dir / "figures" / "frontier_t__clean__s1.png").is_file()
 
@@ -440,3 +449,16 @@ def test_a_case_made_from_two_checkpoints_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"mixes checkpoints: t__clean__fixed-4.jsonl was made with weights "
                                          r"aaaaaaaaaaaa\.\.\., t__clean__fixed-8.jsonl with bbbbbbbbbbbb"):
         A.load_run(run_dir)
+
+
+def test_a_gap_survives_only_where_every_seeds_ci_excludes_0_on_one_side() -> None:
+    from dvac.bench.report.frontier_blocks import _survives
+
+    def gap(lo, hi):
+        return {"gap": (lo + hi) / 2, "ci95": [lo, hi]}
+
+    assert _survives([gap(0.01, 0.2), gap(0.02, 0.1)]) == "yes, above 0"
+    assert _survives([gap(-0.2, -0.01), gap(-0.1, -0.02)]) == "yes, below 0"
+    assert _survives([gap(0.01, 0.2), gap(-0.01, 0.1)]) == "no"
+    assert _survives([gap(0.01, 0.2), gap(-0.2, -0.1)]) == "no"
+    assert _survives([gap(0.01, 0.2), None]) == "–"

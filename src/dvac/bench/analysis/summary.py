@@ -164,6 +164,13 @@ def _seed_pooled_rows(run: Run) -> list[dict[str, Any]]:
     return rows
 
 
+def _pooled_by_train_seed(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per training seed, the gaps pooled over that seed's cases (:func:`pool_cases`): one trained policy per
+    case, so a gap that holds at every seed is the recipe's, one that holds at one seed may be that policy's."""
+    seeds = unique(int(c["train_seed"]) for c in cases)
+    return [{"train_seed": s, "pooled": pool_cases([c for c in cases if int(c["train_seed"]) == s])} for s in seeds]
+
+
 def _paired_rows(run: Run) -> list[dict[str, Any]]:
     rows = []
     for case in unique(key.case for key in run.units):
@@ -273,6 +280,7 @@ def summarize(run: Run, *, resamples: int = DEFAULT_RESAMPLES, seed: int = DEFAU
         "xfit_method": XFIT_METHOD, "splits": DEFAULT_SPLITS,
     }
     frontier["calibration"] = calibration_rows(frontier["pooled"])
+    frontier["pooled_by_train_seed"] = _pooled_by_train_seed(cases) if len(run.train_seeds) > 1 else []
     return {
         "rows": rows,
         "train_seeds": run.train_seeds,

@@ -88,6 +88,9 @@ def frontier_blocks(summary: Mapping[str, Any], figures: Sequence[tuple[Path, st
                               cell(p["frontier"]["nfe"]),
                               cell(p["frontier"]["calls_per_100_steps"]), cell(p["null"]))
                              for p in sorted(pooled, key=lambda p: -(p["frontier"]["calls"] or {"gap": -9.0})["gap"])]))
+    by_seed = frontier.get("pooled_by_train_seed") or []
+    if by_seed and pooled:
+        blocks.extend(_by_seed_blocks(by_seed, pooled))
     calibration = frontier.get("calibration") or []
     if calibration:
         blocks.append(Block("h3", text="Calibration of the measuring stick: the fixed horizons' own gaps"))
@@ -127,3 +130,32 @@ def baseline_blocks(summary: Mapping[str, Any], baseline: str) -> list[Block]:
                           "–" if r["d_replans_pct"] is None or r["d_replans_pct"] != r["d_replans_pct"]
                           else f"{r['d_replans_pct']:+.0f} %") for r in rows]))
     return blocks
+
+
+def _survives(entries: Sequence[Mapping[str, Any] | None]) -> str:
+    """Whether a gap's 95 % CI excludes 0 on the same side at every training seed."""
+    if any(e is None or e["ci95"] is None for e in entries):
+        return "–"
+    if all(e["ci95"][0] > 0 for e in entries):
+        return "yes, above 0"
+    if all(e["ci95"][1] < 0 for e in entries):
+        return "yes, below 0"
+    return "no"
+
+
+def _by_seed_blocks(by_seed: Sequence[Mapping[str, Any]], pooled: Sequence[Mapping[str, Any]]) -> list[Block]:
+    """The pooled frontier gap per training seed beside the one over every seed, and whether it survives."""
+    seeds = [entry["train_seed"] for entry in by_seed]
+    per_seed = [{p["method"]: p["frontier"]["calls"] for p in entry["pooled"]} for entry in by_seed]
+    rows = []
+    for p in sorted(pooled, key=lambda p: -(p["frontier"]["calls"] or {"gap": -9.0})["gap"]):
+        entries = [gaps.get(p["method"]) for gaps in per_seed]
+        rows.append((p["method"], p["kind"], *("–" if e is None else fmt_gap(e["gap"], e["ci95"]) for e in entries),
+                     "–" if p["frontier"]["calls"] is None else fmt_gap(p["frontier"]["calls"]["gap"],
+                                                                       p["frontier"]["calls"]["ci95"]),
+                     _survives(entries)))
+    return [Block("h3", text="Pooled frontier gaps per training seed"),
+            Block("p", text="Each training seed trains one policy per case; a gap pooled over one seed's cases "
+                            "answers for those policies, the gap over every seed for the recipe. It survives where "
+                            "its 95 % CI excludes 0 on the same side at every seed."),
+            table(["method", "kind", *(f"seed {s}" for s in seeds), "every seed", "survives every seed"], rows)]
