@@ -155,6 +155,7 @@ def test_labelling_runs_of_two_slices_merge_into_the_labelling_of_both(slices, t
     assert main(["label", str(second), "--out", str(labels["short"]), *LABEL, "--seed-offset", "1"]) == 0
     assert main(["merge-runs", str(tmp_path / "x"), str(labels["first"]), str(labels["short"])]) == 2
     assert "labelling units differ in seeds" in capsys.readouterr().err
-    assert main(["merge-runs", str(tmp_path / "x"), str(labels["first"]), str(second)]) == 2
-    assert "all be `dvac label` runs or all `dvac bench` runs" in capsys.readouterr().err
+    for sources in ((labels["first"], second), (second, labels["first"])):  # either order
+        assert main(["merge-runs", str(tmp_path / "x"), *map(str, sources)]) == 2
+        assert "all be `dvac label` runs or all `dvac bench` runs" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()

@@ -234,14 +234,15 @@ def _is_labelling(plan: Plan) -> bool:
 def _check_labelling_sources(plans: Sequence[Plan]) -> None:
     """Refuse labelling runs whose decisions do not make one table: a source that is no finished labelling
     run, other versions, units that differ in :data:`LABEL_UNIT_SHARED`, a case in two sources."""
+    for plan in plans:
+        if not _is_labelling(plan):
+            raise ValueError(f"sources must all be `dvac label` runs or all `dvac bench` runs; "
+                             f"{str(plan.path.parent)!r} is a `dvac {plan.kind}` run (preset {plan.preset!r})")
     first = plans[0]
     first_unit = first.config["units"][0]
     owner: dict[Any, str] = {}
     for plan in plans:
         where = str(plan.path.parent)
-        if not _is_labelling(plan):
-            raise ValueError(f"sources must all be `dvac label` runs or all `dvac bench` runs; {where!r} is a "
-                             f"`dvac {plan.kind}` run (preset {plan.preset!r})")
         if plan.document.get("status") != "complete":
             raise ValueError(f"source {where!r} is not finished (status={plan.document.get('status')!r}): "
                              "resume it with the same `dvac label` command first")
