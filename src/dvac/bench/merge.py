@@ -32,7 +32,7 @@ import contextlib
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +46,7 @@ from dvac.rundir import (
     write_plan,
 )
 
+from .decisions import LABEL_KIND
 from .fingerprint import FINGERPRINT_PACKAGES
 from .pipeline import _checkpoint_name, recorded_inference
 from .presets import BenchPreset
@@ -118,15 +119,20 @@ def _copy_file(src: Path, dst: Path) -> None:
     shutil.copy2(src, dst)
 
 
+def _copy_episodes(source: Path, plan: Plan, staging: Path) -> None:
+    """Copy the episode file of every unit ``plan`` lists (a unit without one has none yet)."""
+    for unit in plan.units:
+        path = source / EPISODES_DIR / unit.key.filename
+        if path.is_file():
+            _copy_file(path, staging / EPISODES_DIR / unit.key.filename)
+
+
 def _copy_source(source: Path, plan: Plan, staging: Path) -> None:
     """Copy what the run of ``plan`` consists of: its planned units' episode files, and for its tasks the
     demonstrations, the checkpoints of every training seed and the mode templates; every gate artifact."""
     from .analysis.choice_window import TEMPLATES_DIR
 
-    for unit in plan.units:
-        path = source / EPISODES_DIR / unit.key.filename
-        if path.is_file():
-            _copy_file(path, staging / EPISODES_DIR / unit.key.filename)
+    _copy_episodes(source, plan, staging)
     tasks = list(dict.fromkeys(task for task, _ in plan.config["cases"]))
     seeds = list(plan.config.get("train_seeds", [0]))
     for task in tasks:
@@ -182,32 +188,24 @@ def merge_runs(sources: Sequence[str | os.PathLike], out: str | os.PathLike) -> 
         raise ValueError(f"out={str(out)!r} exists: the merged run is written into a new directory")
     plans = [read_plan(p) for p in paths]
     if any(_is_labelling(plan) for plan in plans):
-        return _merge_labelling(paths, plans, out)
+        _check_labelling_sources(plans)
+        return _staged(paths, out, _build_labelling)
     _check_sources(plans)
+    return _staged(paths, out, _build_bench)
+
+
+def _staged(paths: Sequence[Path], out: Path,
+            build: Callable[[Path, Path, Sequence[Plan], Sequence[Path]], None]) -> Path:
+    """Lock every source (refused at once where another process writes one), read their plans again under the
+    locks (nobody wrote in between), ``build(staging, out, plans, paths)`` into a temporary sibling of ``out``, and
+    rename it into place; an interrupted or refused build leaves nothing behind."""
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.merging-", dir=out.parent))
     try:
         with contextlib.ExitStack() as locks:
-            for path in paths:  # refused at once where another process writes a source
+            for path in paths:
                 locks.enter_context(lock_run_dir(path))
-            plans = [read_plan(p) for p in paths]  # again under the locks: nobody wrote in between
-            seeds = _check_sources(plans)
-            for path, plan in zip(paths, plans, strict=True):
-                _copy_source(path, plan, staging)
-            seconds, calls = recorded_inference(path / EPISODES_DIR / unit.key.filename
-                                                for path, plan in zip(paths, plans, strict=True) for unit in plan.units)
-        first = plans[0]
-        config = dict(first.config)
-        config["cases"] = [list(case) for plan in plans for case in plan.config["cases"]]
-        config["demo_seeds"] = [[task, seed] for task, seed in seeds.items()]
-        units: list[PlannedUnit] = [unit for plan in plans for unit in plan.units]
-        write_plan(
-            staging, kind="bench", preset=first.preset, config=config, versions=dict(first.versions), units=units,
-            control_period_s=first.document.get("control_period_s"),
-            policy_latency_s=seconds / calls if calls else None,
-            status="complete",
-            merged_from=[_provenance(path, plan) for path, plan in zip(paths, plans, strict=True)],
-        )
+            build(staging, out, [read_plan(p) for p in paths], paths)
         os.rename(staging, out)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
@@ -215,9 +213,30 @@ def merge_runs(sources: Sequence[str | os.PathLike], out: str | os.PathLike) -> 
     return out
 
 
-def _provenance(path: Path, plan: Plan) -> dict[str, Any]:
+def _build_bench(staging: Path, out: Path, plans: Sequence[Plan], paths: Sequence[Path]) -> None:
+    """:func:`merge_runs` for bench runs: every source's files (:func:`_copy_source`) and the merged plan."""
+    seeds = _check_sources(plans)
+    for path, plan in zip(paths, plans, strict=True):
+        _copy_source(path, plan, staging)
+    seconds, calls = recorded_inference(path / EPISODES_DIR / unit.key.filename
+                                        for path, plan in zip(paths, plans, strict=True) for unit in plan.units)
+    first = plans[0]
+    config = dict(first.config)
+    config["cases"] = [list(case) for plan in plans for case in plan.config["cases"]]
+    config["demo_seeds"] = [[task, seed] for task, seed in seeds.items()]
+    units: list[PlannedUnit] = [unit for plan in plans for unit in plan.units]
+    write_plan(
+        staging, kind="bench", preset=first.preset, config=config, versions=dict(first.versions), units=units,
+        control_period_s=first.document.get("control_period_s"),
+        policy_latency_s=seconds / calls if calls else None,
+        status="complete",
+        merged_from=[_provenance(path, plan, plan.config["cases"]) for path, plan in zip(paths, plans, strict=True)],
+    )
+
+
+def _provenance(path: Path, plan: Plan, cases: Sequence[Sequence[Any]]) -> dict[str, Any]:
     doc = plan.document
-    return {"run_dir": str(path.resolve()), "cases": [list(c) for c in plan.config["cases"]],
+    return {"run_dir": str(path.resolve()), "cases": [list(c) for c in cases],
             "versions": dict(plan.versions), "wall_time_s": doc.get("wall_time_s"), "stage_s": doc.get("stage_s")}
 
 
@@ -226,8 +245,6 @@ LABEL_UNIT_SHARED = ("method", "seeds", "env", "eval")
 
 
 def _is_labelling(plan: Plan) -> bool:
-    from .decisions import LABEL_KIND
-
     return plan.kind == "eval" and plan.preset == LABEL_KIND
 
 
@@ -261,37 +278,20 @@ def _check_labelling_sources(plans: Sequence[Plan]) -> None:
             owner[planned.key] = where
 
 
-def _merge_labelling(paths: Sequence[Path], plans: Sequence[Plan], out: Path) -> Path:
+def _build_labelling(staging: Path, out: Path, plans: Sequence[Plan], paths: Sequence[Path]) -> None:
     """:func:`merge_runs` for labelling runs: the union of their units and episode files, each unit's policy
     (its checkpoint) as its source recorded it; ``config["source"]`` lists every source's."""
     _check_labelling_sources(plans)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.merging-", dir=out.parent))
-    try:
-        with contextlib.ExitStack() as locks:
-            for path in paths:
-                locks.enter_context(lock_run_dir(path))
-            plans = [read_plan(p) for p in paths]
-            _check_labelling_sources(plans)
-            for path, plan in zip(paths, plans, strict=True):
-                for unit in plan.units:
-                    episodes = path / EPISODES_DIR / unit.key.filename
-                    if episodes.is_file():
-                        _copy_file(episodes, staging / EPISODES_DIR / unit.key.filename)
-        first = plans[0]
-        config = {"units": [{**unit, "run_dir": str(out)} for plan in plans for unit in plan.config["units"]],
-                  "source": [plan.config.get("source") for plan in plans]}
-        write_plan(
-            staging, kind=first.kind, preset=first.preset, config=config, versions=dict(first.versions),
-            units=[unit for plan in plans for unit in plan.units],
-            control_period_s=first.document.get("control_period_s"), status="complete",
-            merged_from=[{"run_dir": str(path.resolve()), "cases": [[u.key.task, u.key.condition, u.key.train_seed]
-                                                                    for u in plan.units],
-                          "versions": dict(plan.versions), "wall_time_s": plan.document.get("wall_time_s")}
-                         for path, plan in zip(paths, plans, strict=True)],
-        )
-        os.rename(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    return out
+    for path, plan in zip(paths, plans, strict=True):
+        _copy_episodes(path, plan, staging)
+    first = plans[0]
+    config = {"units": [{**unit, "run_dir": str(out)}
+                        for plan in plans for unit in plan.config["units"]],
+              "source": [plan.config.get("source") for plan in plans]}
+    write_plan(
+        staging, kind=first.kind, preset=first.preset, config=config, versions=dict(first.versions),
+        units=[unit for plan in plans for unit in plan.units],
+        control_period_s=first.document.get("control_period_s"), status="complete",
+        merged_from=[_provenance(path, plan, [[u.key.task, u.key.condition, u.key.train_seed] for u in plan.units])
+                     for path, plan in zip(paths, plans, strict=True)],
+    )
